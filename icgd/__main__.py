@@ -1,0 +1,5 @@
+import sys
+
+from icgd.cli import main
+
+sys.exit(main())

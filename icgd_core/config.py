@@ -1,0 +1,389 @@
+"""The reconstruction config: the single source of truth for every run (DESIGN.md §5).
+
+Strict pydantic models (frozen, ``extra="forbid"``, no NaN/Inf), each field documented with its
+unit and bounds. Cross-field rules are checked here; rules that also need the data's detector
+shape are checked by :func:`check_geometry`.
+"""
+
+from enum import StrEnum
+from typing import Annotated, Self
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from icgd_core.physics import (
+    Aberrations,
+    aperture_radius_px,
+    detector_pixel_invA,
+    real_space_pixel_A,
+    wavelength_A,
+)
+
+__all__ = [
+    "ConfigError",
+    "Mode",
+    "DataFormat",
+    "CalibrationMethod",
+    "Device",
+    "Precision",
+    "AberrationsConfig",
+    "ExperimentConfig",
+    "DataConfig",
+    "CalibrationConfig",
+    "EngineConfig",
+    "PositionsConfig",
+    "ScheduleConfig",
+    "AffineConfig",
+    "LineConfig",
+    "LPFConfig",
+    "HPFConfig",
+    "ReconstructionConfig",
+    "example_config",
+    "check_geometry",
+    "Geometry",
+]
+
+
+class ConfigError(ValueError):
+    """A config that cannot work with the given data; the message names the field and fix."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(
+        frozen=True, extra="forbid", allow_inf_nan=False, use_attribute_docstrings=True
+    )
+
+
+class Mode(StrEnum):
+    """Which position-correction protocol runs."""
+
+    ICGD = "icgd"
+    GD = "gd"
+    NONE = "none"
+
+
+class DataFormat(StrEnum):
+    """Input file format; ``auto`` decides from the file's signature and suffix."""
+
+    AUTO = "auto"
+    HDF5 = "hdf5"
+    NPY = "npy"
+    ZARR = "zarr"
+    MIB = "mib"
+
+
+class CalibrationMethod(StrEnum):
+    """Geometric calibration variant (DESIGN.md §4.5)."""
+
+    JACOBIAN = "jacobian"
+    FOURIER = "fourier"
+
+
+class Device(StrEnum):
+    """Where the engine runs."""
+
+    CPU = "cpu"
+    GPU = "gpu"
+
+
+class Precision(StrEnum):
+    """Floating-point precision of the bulk arrays."""
+
+    SINGLE = "complex64"
+    DOUBLE = "complex128"
+
+
+_Length = Annotated[float, Field(ge=-1e6, le=1e6)]
+
+
+class AberrationsConfig(_Strict):
+    """Probe aberrations beyond defocus (Krivanek notation), lengths in Å, angles in degrees."""
+
+    C12_A: _Length = 0.0
+    """Twofold astigmatism magnitude, Å."""
+    C12_angle_deg: Annotated[float, Field(ge=-360, le=360)] = 0.0
+    """Twofold astigmatism azimuth, degrees."""
+    C21_A: _Length = 0.0
+    """Axial coma magnitude, Å."""
+    C21_angle_deg: Annotated[float, Field(ge=-360, le=360)] = 0.0
+    """Axial coma azimuth, degrees."""
+    C23_A: _Length = 0.0
+    """Threefold astigmatism magnitude, Å."""
+    C23_angle_deg: Annotated[float, Field(ge=-360, le=360)] = 0.0
+    """Threefold astigmatism azimuth, degrees."""
+    C30_A: Annotated[float, Field(ge=-1e9, le=1e9)] = 0.0
+    """Spherical aberration, Å (1 mm = 1e7 Å)."""
+
+
+class ExperimentConfig(_Strict):
+    """The microscope and scan, as set on the instrument."""
+
+    energy_eV: Annotated[float, Field(ge=1e3, le=1e7)]
+    """Beam energy in eV (e.g. 80000 for 80 kV); 1 keV to 10 MeV."""
+    semiangle_mrad: Annotated[float, Field(gt=0, le=300)]
+    """Probe-forming aperture semi-angle in mrad; (0, 300]."""
+    defocus_A: _Length = 0.0
+    """Defocus in Å, positive = overfocus convention (C10 = −defocus_A)."""
+    aberrations: AberrationsConfig = AberrationsConfig()
+    """Higher-order aberrations; all zero by default."""
+    detector_pixel_mrad: Annotated[float, Field(gt=0, le=100)] | None = None
+    """Angular size of one detector pixel in mrad; give this or ``detector_pixel_invA``."""
+    detector_pixel_invA: Annotated[float, Field(gt=0, le=100)] | None = None
+    """Size of one detector pixel in 1/Å; give this or ``detector_pixel_mrad``."""
+    scan_step_A: Annotated[float, Field(gt=0, le=1e4)]
+    """Nominal scan step in Å (same along both scan axes)."""
+    scan_rotation_deg: Annotated[float, Field(ge=-360, le=360)] = 0.0
+    """Nominal rotation of the scan axes relative to the detector axes, degrees."""
+
+    @model_validator(mode="after")
+    def _one_detector_sampling(self) -> Self:
+        if (self.detector_pixel_mrad is None) == (self.detector_pixel_invA is None):
+            raise ValueError(
+                "experiment: give exactly one of detector_pixel_mrad or detector_pixel_invA"
+            )
+        return self
+
+    @property
+    def wavelength_A(self) -> float:
+        """Relativistic electron wavelength, Å."""
+        return wavelength_A(self.energy_eV)
+
+    @property
+    def pixel_invA(self) -> float:
+        """Detector pixel in 1/Å."""
+        return detector_pixel_invA(
+            self.energy_eV, pixel_mrad=self.detector_pixel_mrad, pixel_invA=self.detector_pixel_invA
+        )
+
+    def aberrations_full(self) -> Aberrations:
+        """All aberrations including C10 = −defocus."""
+        a = self.aberrations
+        return Aberrations(
+            C10_A=-self.defocus_A,
+            C12_A=a.C12_A,
+            C12_angle_deg=a.C12_angle_deg,
+            C21_A=a.C21_A,
+            C21_angle_deg=a.C21_angle_deg,
+            C23_A=a.C23_A,
+            C23_angle_deg=a.C23_angle_deg,
+            C30_A=a.C30_A,
+        )
+
+
+class DataConfig(_Strict):
+    """Where the patterns are in the input file and how to read them."""
+
+    format: DataFormat = DataFormat.AUTO
+    """File format; ``auto`` detects HDF5/EMD, .npy, zarr and Merlin .mib."""
+    dataset_path: str = Field("datacube", min_length=1, max_length=512)
+    """Path of the 4D (or 3D frame-stack) dataset inside an HDF5 file or zarr store."""
+    positions_path: str | None = Field(None, min_length=1, max_length=512)
+    """Dataset of nominal positions ``(N, 2)`` (y, x) Å inside the file; none = the raster."""
+    scan_shape: tuple[Annotated[int, Field(ge=1)], Annotated[int, Field(ge=1)]] | None = None
+    """``(Ny, Nx)`` scan shape; needed for 3D frame stacks and .mib files."""
+    frame_offset: Annotated[int, Field(ge=0)] = 0
+    """Frames to skip at the start of a frame stack (detector trigger offset)."""
+    flyback_columns: Annotated[int, Field(ge=0)] = 0
+    """Columns at the end of each scan row recorded during fly-back, dropped on load."""
+    detector_crop_px: Annotated[int, Field(ge=8)] | None = None
+    """Keep a centred ``K × K`` detector window (before binning); none = the whole detector."""
+    detector_bin: Annotated[int, Field(ge=1, le=16)] = 1
+    """Sum ``b × b`` detector pixels; the detector pixel size in ``experiment`` is unbinned."""
+
+
+class CalibrationConfig(_Strict):
+    """Stage 0: non-iterative geometric calibration of the scan affine."""
+
+    enabled: bool = True
+    """Estimate the global scan affine from the centre of mass and start from it."""
+    method: CalibrationMethod = CalibrationMethod.JACOBIAN
+    """``jacobian`` (SVD of the CoM Jacobian symmetry) or ``fourier`` (CoM Bragg peaks)."""
+
+
+class EngineConfig(_Strict):
+    """The ePIE engine."""
+
+    alpha: Annotated[float, Field(gt=0, le=2)] = 1.0
+    """ePIE object step size α; (0, 2]."""
+    beta: Annotated[float, Field(ge=0, le=2)] = 1.0
+    """ePIE probe step size β; 0 keeps the probe fixed; [0, 2]."""
+    probe_update_start: Annotated[int, Field(ge=0)] = 1
+    """First iteration at which the probe is updated."""
+    batch_size: Annotated[int, Field(ge=1, le=65536)] | None = None
+    """Largest batch of non-overlapping positions processed at once; none = as large as possible."""
+    precision: Precision = Precision.SINGLE
+    """Precision of object, probe and wave arrays."""
+    device: Device = Device.CPU
+    """``cpu`` (NumPy/SciPy) or ``gpu`` (needs the ``gpu`` extra)."""
+    workers: Annotated[int, Field(ge=1, le=256)] | None = None
+    """FFT threads; none = every core this process may use."""
+
+
+class PositionsConfig(_Strict):
+    """The gradient-descent position update (EQ5)."""
+
+    alpha_pos: Annotated[float, Field(gt=0, le=10)] = 1.0
+    """Step size of the GD position update; (0, 10]."""
+    max_step_px: Annotated[float, Field(gt=0, le=10)] | None = 0.5
+    """Clip each raw GD step to this many object pixels per axis; none = no clipping."""
+
+
+class ScheduleConfig(_Strict):
+    """Iteration boundaries of the four stages (paper Fig. 7): ``0 ≤ A ≤ B ≤ C``."""
+
+    A: Annotated[int, Field(ge=0, le=10**6)] = 50
+    """End of stage 1 (ePIE, positions fixed)."""
+    B: Annotated[int, Field(ge=0, le=10**6)] = 1850
+    """End of stage 2 (constrained GD with object deformation)."""
+    C: Annotated[int, Field(ge=0, le=10**6)] = 2150
+    """End of stage 3 (plain GD whose accumulated shifts feed the HPF constraint)."""
+    final: Annotated[int, Field(ge=0, le=10**6)] = 100
+    """Stage 4 iterations: refine object and probe at the final positions."""
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Self:
+        if self.B < self.A:
+            raise ValueError(f"schedule.B ({self.B}) must be ≥ schedule.A ({self.A})")
+        if self.C < self.B:
+            raise ValueError(f"schedule.C ({self.C}) must be ≥ schedule.B ({self.B})")
+        return self
+
+    @property
+    def total(self) -> int:
+        """Iterations of all four stages."""
+        return self.C + self.final
+
+
+class AffineConfig(_Strict):
+    """Affine constraint (EQ6–EQ7)."""
+
+    enabled: bool = True
+    """Apply the affine constraint in stage 2."""
+    weight: Annotated[float, Field(gt=0, le=50)] = 4.0
+    """W_A: weight of the fitted affine component; (0, 50]."""
+
+
+class LineConfig(_Strict):
+    """Line constraint (EQ9) for flags and skips."""
+
+    enabled: bool = True
+    """Apply the line constraint in stage 2."""
+    weight: Annotated[float, Field(gt=0, le=10)] = 0.5
+    """W_L: weight of the per-row component; (0, 10]."""
+    pieces_every: Annotated[int, Field(ge=1, le=10**6)] = 400
+    """One more piece per row every this many stage-2 iterations (starting at one piece)."""
+    max_pieces: Annotated[int, Field(ge=1, le=4096)] | None = None
+    """Upper bound on the pieces per row; none = up to half the row length."""
+
+
+class LPFConfig(_Strict):
+    """Low-pass-filter constraint for smooth non-uniform distortion."""
+
+    enabled: bool = True
+    """Apply the LPF constraint in stage 2."""
+    k_cut_invA: Annotated[float, Field(gt=0, le=100)] | None = None
+    """Cut-off spatial frequency k_l in 1/Å; none = ``fraction`` × the first Bragg peak."""
+    fraction: Annotated[float, Field(gt=0, lt=1)] = 0.5
+    """k_l as a fraction of the strongest Bragg peak of the current object; (0, 1)."""
+
+
+class HPFConfig(_Strict):
+    """High-pass-filter constraint for scan noise, applied once at iteration C."""
+
+    enabled: bool = True
+    """Apply the HPF constraint at the end of stage 3 (else stage 3 is skipped)."""
+    threshold: Annotated[float, Field(gt=1, le=1000)] = 3.0
+    """Power above this multiple of its radial bin's mean marks a Bragg peak; (1, 1000]."""
+
+
+class ReconstructionConfig(_Strict):
+    """Everything a reconstruction needs besides the data."""
+
+    experiment: ExperimentConfig
+    """The microscope and scan."""
+    data: DataConfig = DataConfig()
+    """Where the patterns are in the input file."""
+    calibration: CalibrationConfig = CalibrationConfig()
+    """Stage 0 geometric calibration."""
+    engine: EngineConfig = EngineConfig()
+    """The ePIE engine."""
+    positions: PositionsConfig = PositionsConfig()
+    """The GD position update."""
+    schedule: ScheduleConfig = ScheduleConfig()
+    """Stage boundaries."""
+    affine: AffineConfig = AffineConfig()
+    """Affine constraint."""
+    line: LineConfig = LineConfig()
+    """Line constraint."""
+    lpf: LPFConfig = LPFConfig()
+    """LPF constraint."""
+    hpf: HPFConfig = HPFConfig()
+    """HPF constraint."""
+    mode: Mode = Mode.ICGD
+    """``icgd`` (the protocol), ``gd`` (conventional GD in stage 2) or ``none`` (positions fixed)."""
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 0
+    """Seed of the run's random generator (batch order)."""
+
+    @classmethod
+    def json_schema(cls) -> dict:
+        """The JSON Schema of the config, as published by the service."""
+        return cls.model_json_schema()
+
+
+def example_config() -> ReconstructionConfig:
+    """A complete config with every field at its default; experiment values are placeholders
+    (those of the bundled 80 kV MoS2 simulation) to be edited for a real dataset."""
+    return ReconstructionConfig(
+        experiment=ExperimentConfig(
+            energy_eV=80e3, semiangle_mrad=30.0, detector_pixel_mrad=1.8975, scan_step_A=0.3
+        )
+    )
+
+
+class Geometry(_Strict):
+    """Derived sampling of a config applied to a detector of ``window_px`` pixels."""
+
+    window_px: int
+    pixel_size_A: float
+    aperture_radius_px: float
+    probe_radius_A: float
+
+
+def check_geometry(config: ReconstructionConfig, detector_shape: tuple[int, int]) -> Geometry:
+    """Check that the config can work with a ``detector_shape`` detector (after crop/bin).
+
+    Raises :class:`ConfigError` naming the field and the fix when the bright-field disc does not
+    fit the detector, is too small to sample, or the probe does not fit its window.
+    """
+    ky, kx = detector_shape
+    if ky != kx:
+        raise ConfigError(
+            f"data: the detector window is {ky}×{kx}; a square window is needed "
+            "(set data.detector_crop_px)"
+        )
+    exp = config.experiment
+    pixel_invA = exp.pixel_invA * config.data.detector_bin
+    radius_px = aperture_radius_px(exp.energy_eV, exp.semiangle_mrad, pixel_invA)
+    if radius_px >= ky / 2:
+        raise ConfigError(
+            f"experiment.semiangle_mrad: the bright-field disc (radius {radius_px:.1f} px) does "
+            f"not fit the {ky}-pixel detector; check the semi-angle and detector pixel size"
+        )
+    if radius_px < 2:
+        raise ConfigError(
+            f"experiment.detector_pixel_mrad: the bright-field disc is only {radius_px:.2f} px "
+            "in radius; check the detector pixel size (or reduce data.detector_bin)"
+        )
+    dx = real_space_pixel_A(ky, pixel_invA)
+    lam = exp.wavelength_A
+    alpha = exp.semiangle_mrad * 1e-3
+    defocus_spread = abs(exp.defocus_A) * alpha
+    probe_radius = defocus_spread + 2.0 * 0.61 * lam / alpha
+    window_A = ky * dx
+    if 2 * probe_radius > 0.9 * window_A:
+        raise ConfigError(
+            f"experiment.defocus_A: the probe (diameter ≈ {2 * probe_radius:.1f} Å) does not fit "
+            f"its {window_A:.1f} Å window; reduce the defocus or use a finer detector sampling"
+        )
+    return Geometry(
+        window_px=ky, pixel_size_A=dx, aperture_radius_px=radius_px, probe_radius_A=probe_radius
+    )
