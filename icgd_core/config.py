@@ -122,7 +122,7 @@ class ExperimentConfig(_Strict):
     semiangle_mrad: Annotated[float, Field(gt=0, le=300)]
     """Probe-forming aperture semi-angle in mrad; (0, 300]."""
     defocus_A: _Length = 0.0
-    """Defocus in Å, positive = overfocus convention (C10 = −defocus_A)."""
+    """Defocus in Å, as abTEM and the shared data define it: C10 = −defocus_A."""
     aberrations: AberrationsConfig = AberrationsConfig()
     """Higher-order aberrations; all zero by default."""
     detector_pixel_mrad: Annotated[float, Field(gt=0, le=100)] | None = None
@@ -283,7 +283,7 @@ class LPFConfig(_Strict):
     k_cut_invA: Annotated[float, Field(gt=0, le=100)] | None = None
     """Cut-off spatial frequency k_l in 1/Å; none = ``fraction`` × the first Bragg peak."""
     fraction: Annotated[float, Field(gt=0, lt=1)] = 0.5
-    """k_l as a fraction of the strongest Bragg peak of the current object; (0, 1)."""
+    """k_l as a fraction of the first (nearest significant) Bragg peak of the object; (0, 1)."""
 
 
 class HPFConfig(_Strict):
@@ -291,7 +291,7 @@ class HPFConfig(_Strict):
 
     enabled: bool = True
     """Apply the HPF constraint at the end of stage 3 (else stage 3 is skipped)."""
-    threshold: Annotated[float, Field(gt=1, le=1000)] = 3.0
+    threshold: Annotated[float, Field(gt=1, le=1000)] = 5.0
     """Power above this multiple of its radial bin's mean marks a Bragg peak; (1, 1000]."""
 
 

@@ -59,8 +59,7 @@ def aperture_radius_px(energy_eV: float, semiangle_mrad: float, pixel_invA: floa
 class Aberrations:
     """Axial aberration coefficients in Å (Krivanek notation), angles in degrees.
 
-    ``C10`` is −defocus: a positive ``defocus_A`` (overfocus convention of abTEM/py4DSTEM) is
-    ``C10 = -defocus_A``.
+    ``C10`` is −defocus (``C10 = -defocus_A``), the convention of abTEM and of the shared data.
     """
 
     C10_A: float = 0.0

@@ -1,1 +1,25 @@
+"""Dataset I/O: probe and load HDF5/EMD, .npy, zarr and Merlin .mib files; write simulations.
 
+Every reader raises :class:`DatasetError` with a message that names the file, the dataset or
+byte offset, and the fix.
+"""
+
+from icgd_core.io.errors import DatasetError
+from icgd_core.io.hdf5 import write_simulation_h5
+from icgd_core.io.load import Dataset, dataset_from_simulation, load_dataset
+from icgd_core.io.positions import raster_positions, rotation_matrix, scan_indices
+from icgd_core.io.probe_file import DatasetInfo, detect_format, probe_file
+
+__all__ = [
+    "Dataset",
+    "DatasetError",
+    "DatasetInfo",
+    "dataset_from_simulation",
+    "detect_format",
+    "load_dataset",
+    "probe_file",
+    "raster_positions",
+    "rotation_matrix",
+    "scan_indices",
+    "write_simulation_h5",
+]

@@ -1,0 +1,225 @@
+"""What every reader gives the loader: frames by flat index, plus named position arrays.
+
+A :class:`FrameSource` wraps one array of rank 4 ``(scan_y, scan_x, det_y, det_x)`` or rank 3
+``(frames, det_y, det_x)`` that supports basic slicing along its first axis (an h5py dataset, a
+zarr array, a NumPy memmap) and reads a range of flat frame indices at a time.
+"""
+
+import math
+import os
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from icgd_core.config import DataFormat
+from icgd_core.io.errors import DatasetError
+
+__all__ = [
+    "MAX_DETECTOR_PX",
+    "MAX_FRAMES",
+    "MIN_DETECTOR_PX",
+    "FrameSource",
+    "check_positions",
+    "physical_memory_bytes",
+    "scan_shape_suggestions",
+]
+
+MIN_DETECTOR_PX = 8
+MAX_DETECTOR_PX = 4096
+MAX_FRAMES = 2**26
+
+
+class FrameSource:
+    """Frames of one dataset, read lazily. ``close()`` releases the file."""
+
+    def __init__(
+        self,
+        *,
+        format: DataFormat,
+        path: str,
+        location: str,
+        array: Any,
+        dataset_path: str | None = None,
+        read_positions: Callable[[str], np.ndarray | None] | None = None,
+        read_frames: Callable[[int, int], np.ndarray] | None = None,
+        shape: tuple[int, ...] | None = None,
+        dtype: np.dtype | None = None,
+        close: Callable[[], None] | None = None,
+        size_bytes: int = 0,
+    ):
+        self.format = format
+        self.path = path
+        self.location = location
+        """Where the frames are, for messages (``'file.h5' dataset '/datacube'``)."""
+        self.dataset_path = dataset_path
+        self.size_bytes = size_bytes
+        self._array = array
+        self._read_positions = read_positions
+        self._read_frames_override = read_frames
+        self._close = close
+        self.shape = tuple(int(s) for s in (array.shape if shape is None else shape))
+        self.dtype = np.dtype(array.dtype if dtype is None else dtype)
+        self._check_layout()
+
+    # ---- layout -------------------------------------------------------------------------------
+    def _check_layout(self) -> None:
+        rank = len(self.shape)
+        if rank not in (3, 4):
+            raise DatasetError(
+                f"{self.location} has rank {rank} (shape {self.shape}); need a 4D datacube "
+                "(scan_y, scan_x, det_y, det_x) or a 3D frame stack (frames, det_y, det_x) with "
+                "data.scan_shape; check data.dataset_path",
+                path=self.path,
+                dataset=self.dataset_path,
+            )
+        kind = self.dtype.kind
+        if kind not in "uif" or self.dtype.itemsize > 8:
+            raise DatasetError(
+                f"{self.location} has dtype {self.dtype}, not detector intensities (need integer "
+                "or real floating point); check data.dataset_path",
+                path=self.path,
+                dataset=self.dataset_path,
+            )
+        ky, kx = self.frame_shape
+        if not (
+            MIN_DETECTOR_PX <= ky <= MAX_DETECTOR_PX and MIN_DETECTOR_PX <= kx <= MAX_DETECTOR_PX
+        ):
+            raise DatasetError(
+                f"{self.location}: detector frames of {ky}×{kx} pixels are out of range (expected "
+                f"{MIN_DETECTOR_PX}–{MAX_DETECTOR_PX} per side); the axes may be in another "
+                "order, or data.dataset_path names the wrong dataset",
+                path=self.path,
+                dataset=self.dataset_path,
+            )
+        if self.n_frames < 1:
+            raise DatasetError(
+                f"{self.location} holds no frames (shape {self.shape})",
+                path=self.path,
+                dataset=self.dataset_path,
+            )
+        if self.n_frames > MAX_FRAMES:
+            raise DatasetError(
+                f"{self.location} claims {self.n_frames} frames (shape {self.shape}), more than "
+                f"the {MAX_FRAMES} this service reads; the header or the axes are wrong",
+                path=self.path,
+                dataset=self.dataset_path,
+            )
+
+    @property
+    def frame_shape(self) -> tuple[int, int]:
+        """``(det_y, det_x)`` as recorded."""
+        return self.shape[-2], self.shape[-1]
+
+    @property
+    def n_frames(self) -> int:
+        """Frames in the dataset (scan points of a 4D datacube)."""
+        return math.prod(self.shape[:-2])
+
+    @property
+    def scan_shape_in_file(self) -> tuple[int, int] | None:
+        """``(scan_y, scan_x)`` of a 4D datacube; none for a frame stack."""
+        return (self.shape[0], self.shape[1]) if len(self.shape) == 4 else None
+
+    # ---- reading ------------------------------------------------------------------------------
+    def read_frames(self, start: int, stop: int) -> np.ndarray:
+        """Frames ``[start, stop)`` by flat index, ``(n, det_y, det_x)`` in the stored dtype."""
+        if self._read_frames_override is not None:
+            return self._read_frames_override(start, stop)
+        try:
+            if len(self.shape) == 3:
+                return np.asarray(self._array[start:stop])
+            nx = self.shape[1]
+            row0, row1 = start // nx, -(-stop // nx)
+            block = np.asarray(self._array[row0:row1]).reshape(-1, *self.frame_shape)
+            return block[start - row0 * nx : stop - row0 * nx]
+        except DatasetError:
+            raise
+        except Exception as exc:  # readers raise many types (codecs, HDF5, OS); name them all
+            raise DatasetError(
+                f"{self.location}: cannot read frames {start}–{stop - 1}: "
+                f"{type(exc).__name__}: {exc}. {_read_fix(exc)}",
+                path=self.path,
+                dataset=self.dataset_path,
+            ) from exc
+
+    def read_positions(self, name: str) -> np.ndarray | None:
+        """The array at ``name`` in the same file, or none when absent (or unsupported)."""
+        if self._read_positions is None:
+            return None
+        return self._read_positions(name)
+
+    def close(self) -> None:
+        """Release the file."""
+        if self._close is not None:
+            self._close()
+            self._close = None
+
+    def __enter__(self) -> "FrameSource":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _read_fix(exc: Exception) -> str:
+    text = str(exc).lower()
+    if "filter" in text or "plugin" in text:
+        return "The data use a compression filter that is not installed: install icgd[formats]."
+    return "The file may be truncated or corrupt: re-copy or re-upload it."
+
+
+def check_positions(
+    array: Any, name: str, location: str, counts: tuple[int, ...], path: str
+) -> np.ndarray:
+    """Validate a positions array: ``(N, 2)`` finite numbers with ``N`` in ``counts``."""
+    arr = np.asarray(array)
+    if arr.ndim != 2 or arr.shape[1] != 2 or arr.shape[0] not in counts:
+        want = " or ".join(f"({n}, 2)" for n in counts)
+        raise DatasetError(
+            f"{location}: positions '{name}' have shape {arr.shape}; need {want} (y, x) Å, one "
+            "row per scan point in row-major order; check data.positions_path",
+            path=path,
+            dataset=name,
+        )
+    if arr.dtype.kind not in "uif":
+        raise DatasetError(
+            f"{location}: positions '{name}' have dtype {arr.dtype}; need numbers in Å",
+            path=path,
+            dataset=name,
+        )
+    arr = arr.astype(np.float64)
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        raise DatasetError(
+            f"{location}: positions '{name}' hold {int(bad.sum())} non-finite rows (first: row "
+            f"{int(np.argmax(bad))}); repair them or use the raster (data.positions_path = null)",
+            path=path,
+            dataset=name,
+        )
+    return arr
+
+
+def scan_shape_suggestions(n_frames: int, limit: int = 6) -> list[tuple[int, int]]:
+    """Near-square ``(Ny, Nx)`` factorisations of ``n_frames``, the squarest first."""
+    pairs = []
+    for a in range(1, math.isqrt(n_frames) + 1):
+        if n_frames % a == 0:
+            b = n_frames // a
+            if b <= 16 * a:
+                pairs.append((a, b))
+    pairs.sort(key=lambda p: p[1] / p[0])
+    out: list[tuple[int, int]] = []
+    for a, b in pairs[: limit // 2 + 1]:
+        out.append((a, b))
+        if a != b:
+            out.append((b, a))
+    return out[:limit]
+
+
+def physical_memory_bytes() -> int | None:
+    """Installed memory of this machine, or none when the platform does not say."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None

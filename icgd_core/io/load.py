@@ -1,0 +1,260 @@
+"""Load a dataset into the engine's layout: float32 ``(N, K, K)`` patterns, ifftshifted once.
+
+One pass over the file, a block of scan rows at a time: read, drop fly-back columns, crop, bin,
+check for NaN/Inf and empty patterns, ifftshift, store. A large memory-mapped file is therefore
+read once.
+"""
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from icgd_core.config import DataConfig, DataFormat, ExperimentConfig
+from icgd_core.conventions import REAL
+from icgd_core.io._source import FrameSource, physical_memory_bytes
+from icgd_core.io.errors import DatasetError
+from icgd_core.io.positions import raster_positions
+from icgd_core.io.probe_file import (
+    NOMINAL_NAME,
+    TRUE_NAME,
+    ScanPlan,
+    open_source,
+    plan_scan,
+    read_file_positions,
+    sibling_path,
+)
+from icgd_core.physics import real_space_pixel_A
+
+if TYPE_CHECKING:
+    from icgd_core.simulate import Simulation
+
+__all__ = ["Dataset", "dataset_from_simulation", "load_dataset"]
+
+_CHUNK_BYTES = 64 << 20
+# An all-zero pattern is implausible when patterns hold this many counts on average
+# (Poisson probability exp(-20) ≈ 2e-9); below it (very low dose) empty patterns are kept.
+_ZERO_PATTERN_MIN_MEAN = 20.0
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """Patterns and positions ready for the engine. Arrays are read-only.
+
+    ``positions_true_A`` is in the frame of ``positions_nominal_A``: when the nominal positions
+    are the raster and the file also carries ``positions_nominal``, the true positions are
+    translated by the difference of the two nominal sets' means.
+    """
+
+    patterns: np.ndarray
+    """float32 ``(N, K, K)``, zero frequency at ``(0, 0)`` (ifftshifted)."""
+    scan_shape: tuple[int, int]
+    """``(Ny, Nx)``, ``N = Ny * Nx``, row-major."""
+    positions_nominal_A: np.ndarray
+    """float64 ``(N, 2)`` ``(y, x)`` Å: from ``data.positions_path`` or the centred raster."""
+    positions_true_A: np.ndarray | None
+    """float64 ``(N, 2)`` when the file has ``positions_true`` (benchmarks), else none."""
+    pixel_size_A: float
+    """Real-space pixel of the reconstruction, ``1 / (K Δk)`` with the binned detector pixel."""
+    sha256: str | None = None
+    """Whole-file checksum when the caller knows it (the service does)."""
+    source: str = ""
+    """Where the patterns came from, for messages."""
+
+    @property
+    def n_positions(self) -> int:
+        """N."""
+        return self.patterns.shape[0]
+
+    @property
+    def window_px(self) -> int:
+        """K."""
+        return self.patterns.shape[-1]
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+def _bin(frames: np.ndarray, b: int) -> np.ndarray:
+    if b == 1:
+        return frames
+    n, ky, kx = frames.shape
+    return frames.reshape(n, ky // b, b, kx // b, b).sum(axis=(2, 4))
+
+
+def _check_memory(src: FrameSource, plan: ScanPlan) -> None:
+    ny, nx = plan.scan_shape
+    ky, kx = plan.pattern_shape
+    need = ny * nx * ky * kx * np.dtype(REAL).itemsize
+    have = physical_memory_bytes()
+    if have is not None and need > have:
+        raise DatasetError(
+            f"{src.location}: loading needs {need / 2**30:.1f} GiB ({ny * nx} patterns of "
+            f"{ky}×{kx} float32) but this machine has {have / 2**30:.1f} GiB; set "
+            "data.detector_bin or data.detector_crop_px, or use a larger worker",
+            path=src.path,
+            dataset=src.dataset_path,
+        )
+
+
+def _read_patterns(src: FrameSource, plan: ScanPlan) -> np.ndarray:
+    ny, nx_rec = plan.recorded_scan_shape
+    nx = nx_rec - plan.flyback_columns
+    k = plan.pattern_shape
+    y0, x0 = plan.crop_start
+    cy, cx = plan.crop_size
+    out = np.empty((ny * nx, *k), dtype=REAL)
+    row_bytes = nx_rec * src.frame_shape[0] * src.frame_shape[1] * max(src.dtype.itemsize, 4)
+    rows_per_chunk = max(1, _CHUNK_BYTES // row_bytes)
+    check_finite = src.dtype.kind == "f"
+    bad_values = bad_patterns = 0
+    first_bad = first_zero = -1
+    zero_patterns = 0
+    total = 0.0
+    for r0 in range(0, ny, rows_per_chunk):
+        r1 = min(ny, r0 + rows_per_chunk)
+        start = plan.frame_offset + r0 * nx_rec
+        raw = src.read_frames(start, start + (r1 - r0) * nx_rec)
+        raw = raw.reshape(r1 - r0, nx_rec, *src.frame_shape)[:, :nx]
+        raw = raw.reshape(-1, *src.frame_shape)[:, y0 : y0 + cy, x0 : x0 + cx]
+        frames = _bin(raw.astype(REAL), plan.detector_bin)
+        if check_finite:
+            finite = np.isfinite(frames)
+            if not finite.all():
+                per_pattern = (~finite).sum(axis=(1, 2))
+                bad_values += int(per_pattern.sum())
+                bad_patterns += int(np.count_nonzero(per_pattern))
+                if first_bad < 0:
+                    first_bad = r0 * nx + int(np.argmax(per_pattern > 0))
+                frames = np.where(finite, frames, 0)
+        sums = frames.sum(axis=(1, 2), dtype=np.float64)
+        total += float(sums.sum())
+        zeros = ~np.any(frames != 0, axis=(1, 2))
+        if zeros.any():
+            zero_patterns += int(zeros.sum())
+            if first_zero < 0:
+                first_zero = r0 * nx + int(np.argmax(zeros))
+        out[r0 * nx : r1 * nx] = np.fft.ifftshift(frames, axes=(-2, -1))
+
+    def where(m: int) -> str:
+        iy, ix = divmod(m, nx)
+        return f"file frame {plan.frame_offset + iy * nx_rec + ix} (scan iy={iy}, ix={ix})"
+
+    if bad_values:
+        raise DatasetError(
+            f"{src.location}: {bad_values} non-finite values (NaN or Inf) in {bad_patterns} of "
+            f"{ny * nx} patterns; the first is {where(first_bad)}. Replace them (e.g. by 0 for "
+            "dead pixels) before loading",
+            path=src.path,
+            dataset=src.dataset_path,
+        )
+    n = ny * nx
+    if zero_patterns == n:
+        raise DatasetError(
+            f"{src.location}: every pattern is zero; the dataset holds no signal. Check "
+            "data.dataset_path (it may name a mask or dark frame) and the detector settings",
+            path=src.path,
+            dataset=src.dataset_path,
+        )
+    mean = total / max(1, n - zero_patterns)
+    if zero_patterns and mean >= _ZERO_PATTERN_MIN_MEAN:
+        raise DatasetError(
+            f"{src.location}: {zero_patterns} of {n} patterns are entirely zero (the first is "
+            f"{where(first_zero)}) while the others hold {mean:.4g} counts on average; this "
+            "usually means skipped trigger frames (set data.frame_offset) or fly-back columns "
+            "(set data.flyback_columns)",
+            path=src.path,
+            dataset=src.dataset_path,
+        )
+    return out
+
+
+def _positions(
+    src: FrameSource, plan: ScanPlan, data: DataConfig, experiment: ExperimentConfig
+) -> tuple[np.ndarray, np.ndarray | None]:
+    raster = raster_positions(
+        plan.scan_shape, experiment.scan_step_A, rotation_deg=experiment.scan_rotation_deg
+    )
+    translate = np.zeros(2)
+    if data.positions_path is not None:
+        nominal = read_file_positions(src, plan, data.positions_path)
+        if nominal is None:
+            raise DatasetError(
+                f"{src.location}: data.positions_path '{data.positions_path}' is not in the "
+                "file; set it to the positions dataset or to null (the raster)",
+                path=src.path,
+                dataset=data.positions_path,
+            )
+    else:
+        nominal = raster
+        in_file = read_file_positions(src, plan, sibling_path(src.dataset_path, NOMINAL_NAME))
+        if in_file is not None:
+            translate = raster.mean(axis=0) - in_file.mean(axis=0)
+    true = read_file_positions(src, plan, sibling_path(src.dataset_path, TRUE_NAME))
+    if true is not None:
+        true = true + translate
+    return nominal, true
+
+
+def _load(
+    src: FrameSource, data: DataConfig, experiment: ExperimentConfig, sha256: str | None
+) -> Dataset:
+    plan = plan_scan(src, data, require_scan=True)
+    ky, kx = plan.pattern_shape
+    if ky != kx:
+        raise DatasetError(
+            f"{src.location}: the patterns are {ky}×{kx} pixels; the engine needs a square "
+            f"window: set data.detector_crop_px (at most {min(ky, kx) * plan.detector_bin})",
+            path=src.path,
+            dataset=src.dataset_path,
+        )
+    _check_memory(src, plan)
+    patterns = _read_patterns(src, plan)
+    nominal, true = _positions(src, plan, data, experiment)
+    pixel_invA = experiment.pixel_invA * plan.detector_bin
+    return Dataset(
+        patterns=_readonly(patterns),
+        scan_shape=plan.scan_shape,
+        positions_nominal_A=_readonly(np.ascontiguousarray(nominal, dtype=np.float64)),
+        positions_true_A=None if true is None else _readonly(np.ascontiguousarray(true)),
+        pixel_size_A=real_space_pixel_A(ky, pixel_invA),
+        sha256=sha256,
+        source=src.location,
+    )
+
+
+def load_dataset(
+    path: str | Path,
+    data: DataConfig,
+    experiment: ExperimentConfig,
+    *,
+    sha256: str | None = None,
+) -> Dataset:
+    """Read ``path`` as ``data`` says, with positions from the file or the raster.
+
+    Raises :class:`DatasetError` naming the dataset, frame or byte offset and the fix for every
+    problem :func:`probe_file` finds, and for NaN/Inf values (how many, the first frame), empty
+    patterns, non-square patterns and data too large for this machine.
+    """
+    with open_source(path, data) as src:
+        return _load(src, data, experiment, sha256)
+
+
+def dataset_from_simulation(sim: "Simulation", data: DataConfig | None = None) -> Dataset:
+    """The :class:`Dataset` that loading ``sim``'s HDF5 file would give, without the file."""
+    data = DataConfig() if data is None else data
+    src = FrameSource(
+        format=DataFormat.HDF5,
+        path="<simulation>",
+        location=f"simulation ({sim.case.value})",
+        array=sim.patterns,
+        dataset_path="/datacube",
+        read_positions={
+            "/positions_nominal": sim.positions_nominal_A,
+            "/positions_true": sim.positions_true_A,
+        }.get,
+    )
+    return _load(src, data, sim.params.experiment(), None)

@@ -1,0 +1,367 @@
+"""The iCGD workflow (paper Fig. 7): calibration, then four stages of ePIE with position updates.
+
+Stage 0: geometric calibration (optional). Stage 1, iterations ``[0, A)``: ePIE, positions fixed.
+Stage 2, ``[A, B)``: ePIE + GD shifts, constrained by the affine, line and LPF constraints, object
+deformed by the affine + LPF part. Stage 3, ``[B, C)``: ePIE + plain GD; at C the HPF constraint
+acts on ``positions_C − positions_B``. Stage 4: restore the state saved at B, move positions by
+the HPF shifts, refine object and probe for ``final`` iterations. Modes ``gd`` (stages 2–3 plain
+GD, no restore) and ``none`` (positions fixed) run the same schedule for comparison.
+
+The workflow reports through one callback and never prints; all state lives in a
+:class:`~icgd_core.checkpoint.Checkpoint`, so a run can stop and resume anywhere.
+"""
+
+import dataclasses
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from icgd_core.calibration import apply_to_patterns, apply_to_positions, calibrate
+from icgd_core.checkpoint import Checkpoint
+from icgd_core.config import Mode, ReconstructionConfig, check_geometry
+from icgd_core.constraints import (
+    affine_component,
+    affine_field,
+    bragg_cutoff_invA,
+    deform_object,
+    hpf_component,
+    line_component,
+    lpf_component,
+)
+from icgd_core.engine import EpiePlan, epie_iteration, initial_state
+from icgd_core.io import Dataset
+from icgd_core.workflow_types import (
+    ProgressReport,
+    ReconstructionResult,
+    ReconstructionStopped,
+    Stage,
+)
+
+__all__ = [
+    "reconstruct",
+    "stage_plan",
+    "Stage",
+    "ProgressReport",
+    "ReconstructionResult",
+    "ReconstructionStopped",
+    "Checkpoint",
+]
+
+_SHIFT_CLASSES = ("affine", "line", "lpf", "hpf", "unconstrained")
+
+
+def stage_plan(config: ReconstructionConfig) -> tuple[tuple[Stage, int, int], ...]:
+    """The iterative stages as ``(stage, first, end)`` global iteration ranges, empty ones out.
+
+    In ``icgd`` mode with the HPF constraint disabled, stage 3 has nothing to feed and is
+    skipped: stage 4 follows B directly.
+    """
+    s = config.schedule
+    c = s.B if (config.mode is Mode.ICGD and not config.hpf.enabled) else s.C
+    ranges = (
+        (Stage.STAGE1, 0, s.A),
+        (Stage.STAGE2, s.A, s.B),
+        (Stage.STAGE3, s.B, c),
+        (Stage.STAGE4, c, c + s.final),
+    )
+    return tuple(r for r in ranges if r[2] > r[1])
+
+
+def _stage_at(plan, iteration: int) -> tuple[Stage, int, int]:
+    for stage, first, end in plan:
+        if first <= iteration < end:
+            return stage, first, end
+    raise ValueError(f"iteration {iteration} is outside the schedule")
+
+
+def _rms(update_A: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(update_A**2, axis=1)))) if update_A.size else 0.0
+
+
+def _initial_checkpoint(
+    dataset: Dataset, config: ReconstructionConfig, callback, patterns: np.ndarray
+) -> tuple[Checkpoint, np.ndarray]:
+    """Stage 0 and the initial engine state, as a checkpoint at iteration 0."""
+    started = time.perf_counter()
+    geometry = check_geometry(config, patterns.shape[-2:])
+    nominal = np.asarray(dataset.positions_nominal_A, dtype=np.float64)
+    calibrated = nominal
+    calibration: dict[str, Any] | None = None
+    transposed = False
+    if config.calibration.enabled:
+        result = calibrate(
+            patterns,
+            dataset.scan_shape,
+            nominal,
+            config.experiment.scan_step_A,
+            config.experiment.pixel_invA * config.data.detector_bin,
+            config.calibration,
+        )
+        calibrated = apply_to_positions(nominal, nominal.mean(axis=0), result)
+        patterns = apply_to_patterns(patterns, result)
+        transposed = bool(result.transpose_detected)
+        calibration = result.as_dict()
+        if callback is not None:
+            callback(
+                ProgressReport(Stage.CALIBRATION, 1, 1, 0, _total(config), float("nan"),
+                               _rms(calibrated - nominal))
+            )
+    state = initial_state(
+        patterns, calibrated, geometry.pixel_size_A, config.experiment, config.data
+    )
+    rng = np.random.default_rng(config.seed)
+    checkpoint = Checkpoint(
+        config_json=config.model_dump_json(),
+        next_iteration=0,
+        object=state.object,
+        probe=state.probe,
+        positions_A=state.positions_A,
+        object_origin_A=np.asarray(state.object_origin_A, dtype=np.float64),
+        pixel_size_A=float(state.pixel_size_A),
+        positions_nominal_A=nominal,
+        positions_calibrated_A=calibrated,
+        patterns_transposed=transposed,
+        rng_state=rng.bit_generator.state,
+        calibration=calibration,
+        shifts={name: np.zeros_like(nominal) for name in _SHIFT_CLASSES},
+        timings_s={"calibration": time.perf_counter() - started},
+    )
+    return checkpoint, patterns
+
+
+def _total(config: ReconstructionConfig) -> int:
+    return stage_plan(config)[-1][2] if stage_plan(config) else 0
+
+
+class _Run:
+    """Mutable state of one run between checkpoints (private to :func:`reconstruct`)."""
+
+    def __init__(self, checkpoint: Checkpoint, config: ReconstructionConfig, plan: EpiePlan,
+                 scan_shape: tuple[int, int]):
+        self.config = config
+        self.plan = plan
+        self.scan_shape = scan_shape
+        self.checkpoint = checkpoint
+        self.state = plan.state_from(checkpoint)
+        self.rng = np.random.default_rng()
+        self.rng.bit_generator.state = checkpoint.rng_state
+        self.iteration = checkpoint.next_iteration
+        self.error = list(checkpoint.error)
+        self.update_rms = list(checkpoint.position_update_rms_A)
+        self.shifts = {k: np.array(v) for k, v in checkpoint.shifts.items()}
+        self.history = dict(checkpoint.positions_history)
+        self.saved_b = checkpoint.saved_b
+        self.k_cut = checkpoint.k_cut_invA
+        self.timings = dict(checkpoint.timings_s)
+
+    # -- the stages' position updates -------------------------------------------------------
+    def _constrained_update(self, d: np.ndarray, stage_iteration: int) -> np.ndarray:
+        """Stage 2 (``icgd``): split the raw GD shifts into the constrained classes."""
+        cfg = self.config
+        positions = self.state.positions_A
+        centre = positions.mean(axis=0)
+        residual = d
+        d_aff = np.zeros_like(d)
+        d_line = np.zeros_like(d)
+        d_lpf = np.zeros_like(d)
+        if cfg.affine.enabled:
+            fit = affine_component(residual, positions, centre, cfg.affine.weight)
+            d_aff = fit.shift_A
+            residual = residual - affine_field(positions, centre, fit.matrix)
+        if cfg.line.enabled:
+            pieces = 1 + stage_iteration // cfg.line.pieces_every
+            max_pieces = cfg.line.max_pieces or max(1, self.scan_shape[1] // 2)
+            pieces = min(pieces, max_pieces)
+            unweighted = line_component(residual, self.scan_shape, pieces, 1.0)
+            d_line = cfg.line.weight * unweighted
+            residual = residual - unweighted
+        if cfg.lpf.enabled:
+            d_lpf = lpf_component(
+                residual, self.scan_shape, cfg.experiment.scan_step_A, self._k_cut()
+            )
+        deformation = d_aff + d_lpf
+        if np.any(deformation):
+            deformed = deform_object(
+                self.state.object, self.state.pixel_size_A, self.state.object_origin_A,
+                positions, deformation, self.scan_shape,
+            )
+            self.state = dataclasses.replace(self.state, object=deformed)
+        self.shifts["affine"] += d_aff
+        self.shifts["line"] += d_line
+        self.shifts["lpf"] += d_lpf
+        return d_aff + d_line + d_lpf
+
+    def _k_cut(self) -> float:
+        """k_l in 1/Å: from the config, or once from the object at the start of stage 2."""
+        if self.k_cut is None:
+            if self.config.lpf.k_cut_invA is not None:
+                self.k_cut = float(self.config.lpf.k_cut_invA)
+            else:
+                self.k_cut = float(
+                    bragg_cutoff_invA(
+                        self.state.object, self.state.pixel_size_A, self.config.lpf.fraction
+                    ).k_cut_invA
+                )
+        return self.k_cut
+
+    def _end_of_stage3(self) -> np.ndarray:
+        """At C (``icgd``): HPF on the stage-3 shifts, then restart from the state saved at B."""
+        saved = self.saved_b
+        accumulated = self.state.positions_A - saved["positions_A"]
+        d_hpf = hpf_component(
+            accumulated, self.scan_shape, self.config.experiment.scan_step_A, self._k_cut(),
+            self.config.hpf.threshold,
+        )
+        self.shifts["hpf"] = d_hpf
+        before = self.state.positions_A
+        self.state = dataclasses.replace(
+            self.state,
+            object=saved["object"].copy(),
+            probe=saved["probe"].copy(),
+            positions_A=saved["positions_A"] + d_hpf,
+        )
+        return self.state.positions_A - before
+
+    # -- one iteration ----------------------------------------------------------------------
+    def step(self, stage: Stage, first: int) -> float:
+        cfg = self.config
+        mode = cfg.mode
+        stage_iteration = self.iteration - first
+        if stage is Stage.STAGE3 and stage_iteration == 0 and mode is Mode.ICGD:
+            self.saved_b = {
+                "object": self.state.object.copy(),
+                "probe": self.state.probe.copy(),
+                "positions_A": self.state.positions_A.copy(),
+            }
+        restart_update = np.zeros_like(self.state.positions_A)
+        if stage is Stage.STAGE4 and stage_iteration == 0 and self.saved_b is not None:
+            restart_update = self._end_of_stage3()
+        moves = stage in (Stage.STAGE2, Stage.STAGE3) and mode is not Mode.NONE
+        update_probe = cfg.engine.beta > 0 and self.iteration >= cfg.engine.probe_update_start
+        result = epie_iteration(
+            self.plan,
+            self.state,
+            rng=self.rng,
+            update_object=True,
+            update_probe=update_probe,
+            position_step=cfg.positions if moves else None,
+        )
+        self.state = result.state
+        update = np.zeros_like(self.state.positions_A)
+        if moves:
+            d = result.shifts_A
+            if stage is Stage.STAGE2 and mode is Mode.ICGD:
+                update = self._constrained_update(d, stage_iteration)
+            elif mode in (Mode.ICGD, Mode.GD):
+                update = d
+                self.shifts["unconstrained"] += d
+            else:
+                raise ValueError(f"unknown mode {mode!r}")
+            self.state = dataclasses.replace(
+                self.state, positions_A=self.state.positions_A + update
+            )
+        update = update + restart_update
+        self.error.append(float(result.error))
+        self.update_rms.append(_rms(update))
+        self.iteration += 1
+        return self.update_rms[-1]
+
+    # -- snapshots ----------------------------------------------------------------------------
+    def snapshot(self) -> Checkpoint:
+        return dataclasses.replace(
+            self.checkpoint,
+            next_iteration=self.iteration,
+            object=self.state.object.copy(),
+            probe=self.state.probe.copy(),
+            positions_A=self.state.positions_A.copy(),
+            object_origin_A=np.asarray(self.state.object_origin_A, dtype=np.float64),
+            rng_state=self.rng.bit_generator.state,
+            error=tuple(self.error),
+            position_update_rms_A=tuple(self.update_rms),
+            k_cut_invA=self.k_cut,
+            saved_b=self.saved_b,
+            shifts={k: v.copy() for k, v in self.shifts.items()},
+            positions_history=dict(self.history),
+            timings_s=dict(self.timings),
+        )
+
+    def result(self, completed: bool, stage: str) -> ReconstructionResult:
+        c = self.checkpoint
+        return ReconstructionResult(
+            object=self.state.object.copy(),
+            probe=self.state.probe.copy(),
+            object_origin_A=np.asarray(self.state.object_origin_A, dtype=np.float64),
+            pixel_size_A=float(self.state.pixel_size_A),
+            positions_nominal_A=c.positions_nominal_A,
+            positions_calibrated_A=c.positions_calibrated_A,
+            positions_final_A=self.state.positions_A.copy(),
+            positions_history=dict(self.history),
+            shifts={k: v.copy() for k, v in self.shifts.items()},
+            error=tuple(self.error),
+            position_update_rms_A=tuple(self.update_rms),
+            calibration=c.calibration,
+            k_cut_invA=self.k_cut,
+            config_json=self.config.model_dump_json(),
+            completed=completed,
+            stage=stage,
+            iteration=self.iteration,
+            timings_s=dict(self.timings),
+        )
+
+
+def reconstruct(
+    dataset: Dataset,
+    config: ReconstructionConfig,
+    *,
+    callback: Callable[[ProgressReport], None] | None = None,
+    resume_from: Checkpoint | None = None,
+    checkpoint_every: int = 0,
+    on_checkpoint: Callable[[Checkpoint], None] | None = None,
+) -> ReconstructionResult:
+    """Run the workflow of ``config.mode`` on ``dataset``; see the module docstring.
+
+    ``callback`` receives one :class:`ProgressReport` per iteration (and one for calibration)
+    and may raise to stop: the run then raises :class:`ReconstructionStopped` carrying the
+    partial result. Every ``checkpoint_every`` iterations ``on_checkpoint`` receives a
+    :class:`Checkpoint`; ``resume_from`` continues from one, ending identical to an
+    uninterrupted run.
+    """
+    patterns = dataset.patterns
+    if resume_from is None:
+        checkpoint, patterns = _initial_checkpoint(dataset, config, callback, patterns)
+    else:
+        if resume_from.config_json != config.model_dump_json():
+            raise ValueError("the checkpoint was written by a run with a different config")
+        checkpoint = resume_from
+        if checkpoint.patterns_transposed:
+            patterns = np.swapaxes(patterns, -1, -2)
+    plan = EpiePlan(patterns, config.engine)
+    run = _Run(checkpoint, config, plan, tuple(dataset.scan_shape))
+    stages = stage_plan(config)
+    total = _total(config)
+    stage_name = Stage.STAGE1.value
+    try:
+        while run.iteration < total:
+            stage, first, end = _stage_at(stages, run.iteration)
+            stage_name = stage.value
+            started = time.perf_counter()
+            update_rms = run.step(stage, first)
+            run.timings[stage.value] = run.timings.get(stage.value, 0.0) + (
+                time.perf_counter() - started
+            )
+            if run.iteration == end:
+                run.history[stage.value] = run.state.positions_A.copy()
+            if callback is not None:
+                callback(
+                    ProgressReport(stage, run.iteration - first, end - first, run.iteration - 1,
+                                   total, run.error[-1], update_rms)
+                )
+            if on_checkpoint is not None and checkpoint_every and (
+                run.iteration % checkpoint_every == 0 and run.iteration < total
+            ):
+                on_checkpoint(run.snapshot())
+    except Exception as cause:
+        raise ReconstructionStopped(run.result(False, stage_name), cause) from cause
+    return run.result(True, stage_name)

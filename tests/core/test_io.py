@@ -1,0 +1,482 @@
+"""Dataset I/O: round trips for every format, the load options, and a clear error per bad input."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+import zarr
+
+import icgd_core.io.load as load_module
+from icgd_core.config import DataConfig, DataFormat, ExperimentConfig
+from icgd_core.io import (
+    DatasetError,
+    dataset_from_simulation,
+    detect_format,
+    load_dataset,
+    probe_file,
+    raster_positions,
+    write_simulation_h5,
+)
+from icgd_core.io.mib import parse_mib_header
+from icgd_core.physics import real_space_pixel_A
+from icgd_core.simulate import ErrorCase, SimulationParams, simulate
+
+EXPERIMENT = ExperimentConfig(
+    energy_eV=80e3, semiangle_mrad=30.0, detector_pixel_mrad=1.8975, scan_step_A=0.3
+)
+K = 48  # detector of the 16×16 fixtures
+
+
+@pytest.fixture(scope="module")
+def sim(sim_compress_16):
+    return sim_compress_16
+
+
+@pytest.fixture(scope="module")
+def counts(make_simulation):
+    """Integer-valued patterns (Poisson at 1e5 e/Å²), 16×16 scan, 48-px detector."""
+    return make_simulation(ErrorCase.NONE, dose=1e5)
+
+
+def _frames(sim):
+    return np.asarray(sim.patterns).reshape(-1, K, K)
+
+
+def _detector_layout(dataset):
+    return np.fft.fftshift(dataset.patterns, axes=(1, 2))
+
+
+def _mib(frames, depth="U16", header_bytes=384, pad=b"\x00", width=None, height=None):
+    """A Merlin file built by hand: per frame an ASCII header padded to its size, then pixels."""
+    dtype = {"U08": ">u1", "U16": ">u2", "U32": ">u4", "U64": ">u8", "R64": ">u8"}.get(depth, ">u1")
+    _, h, w = frames.shape
+    out = bytearray()
+    for i, frame in enumerate(frames):
+        head = (
+            f"MQ1,{i + 1:06d},{header_bytes:05d},01,{width or w:04d},{height or h:04d},{depth},"
+            f"   1x1,01,2024-03-01 10:00:00.000000,0.001000,0,0,0,1.200000E+1,5.110000E+2,"
+            "0.000000E+0,0.000000E+0,0.000000E+0,0.000000E+0,0.000000E+0,0.000000E+0,3RX,"
+            "MQ1A,2024-03-01T10:00:00.000000000Z,1000000ns,12,"
+        ).encode("ascii")
+        out += head.ljust(header_bytes, pad)
+        out += frame.astype(dtype).tobytes()
+    return bytes(out)
+
+
+# ---- round trips ------------------------------------------------------------------------------
+def test_hdf5_round_trip_of_a_simulation(sim, tmp_path):
+    path = write_simulation_h5(sim, tmp_path / "sim.h5")
+    ds = load_dataset(path, DataConfig(), sim.params.experiment())
+    assert ds.patterns.shape == (256, K, K)
+    assert ds.patterns.dtype == np.float32
+    np.testing.assert_array_equal(_detector_layout(ds), _frames(sim))
+    # ifftshifted once: the zero frequency of the detector's (K//2, K//2) is now at (0, 0)
+    np.testing.assert_array_equal(ds.patterns[:, 0, 0], _frames(sim)[:, K // 2, K // 2])
+    np.testing.assert_allclose(ds.positions_nominal_A, sim.positions_nominal_A, atol=1e-12)
+    np.testing.assert_array_equal(ds.positions_true_A, sim.positions_true_A)
+    assert ds.scan_shape == (16, 16)
+    assert ds.pixel_size_A == pytest.approx(sim.pixel_size_A)
+    with h5py.File(path, "r") as f:
+        assert f.attrs["error_case"] == "compress"
+        assert json.loads(f.attrs["error_params_json"])["compression"] == 0.05
+        np.testing.assert_array_equal(f["scan_index"][17], [1, 1])
+        np.testing.assert_array_equal(f["object_true"][()], sim.object_true)
+    assert not ds.patterns.flags.writeable
+    via_memory = dataset_from_simulation(sim)
+    np.testing.assert_array_equal(via_memory.patterns, ds.patterns)
+    np.testing.assert_array_equal(via_memory.positions_true_A, ds.positions_true_A)
+
+
+def test_hdf5_positions_from_the_file(sim, tmp_path):
+    path = write_simulation_h5(sim, tmp_path / "sim.h5")
+    ds = load_dataset(path, DataConfig(positions_path="positions_true"), EXPERIMENT)
+    np.testing.assert_array_equal(ds.positions_nominal_A, sim.positions_true_A)
+
+
+def test_scan_rotation_rotates_the_raster(make_simulation, tmp_path):
+    rot = make_simulation(ErrorCase.ROTATION)
+    path = write_simulation_h5(rot, tmp_path / "rot.h5")
+    experiment = EXPERIMENT.model_copy(update={"scan_rotation_deg": 2.0})
+    ds = load_dataset(path, DataConfig(), experiment)
+    np.testing.assert_allclose(ds.positions_nominal_A, rot.positions_true_A, atol=1e-12)
+
+
+@pytest.mark.parametrize("order", ["C", "F"])
+def test_npy_round_trip_4d(sim, tmp_path, order):
+    path = tmp_path / "cube.npy"
+    np.save(path, np.asarray(np.asarray(sim.patterns), order=order))
+    info = probe_file(path, DataConfig())
+    assert (info.format, info.shape, info.scan_shape) == ("npy", (16, 16, K, K), (16, 16))
+    ds = load_dataset(path, DataConfig(), EXPERIMENT)
+    np.testing.assert_array_equal(_detector_layout(ds), _frames(sim))
+    np.testing.assert_allclose(ds.positions_nominal_A, raster_positions((16, 16), 0.3))
+    assert ds.positions_true_A is None
+
+
+def test_npy_frame_stack_with_offset_flyback_crop_and_bin(counts, tmp_path):
+    frames = _frames(counts).astype(np.uint16)  # 256 frames, 16 rows of 16
+    # 3 leading trigger frames, and 2 fly-back frames at the end of every row
+    rows = frames.reshape(16, 16, K, K)
+    flyback = np.concatenate([rows, rows[:, :2]], axis=1).reshape(-1, K, K)
+    stack = np.concatenate([np.full((3, K, K), 7, np.uint16), flyback])
+    path = tmp_path / "stack.npy"
+    np.save(path, stack)
+    data = DataConfig(
+        scan_shape=(16, 18), frame_offset=3, flyback_columns=2, detector_crop_px=32, detector_bin=2
+    )
+    info = probe_file(path, data)
+    assert info.scan_shape == (16, 16)
+    assert info.pattern_shape == (16, 16)
+    ds = load_dataset(path, data, EXPERIMENT)
+    cropped = frames[:, K // 2 - 16 : K // 2 + 16, K // 2 - 16 : K // 2 + 16].astype(np.float64)
+    binned = cropped.reshape(256, 16, 2, 16, 2).sum(axis=(2, 4))
+    np.testing.assert_array_equal(_detector_layout(ds), binned)
+    assert ds.scan_shape == (16, 16)
+    np.testing.assert_allclose(ds.positions_nominal_A, raster_positions((16, 16), 0.3))
+    # binning b doubles the detector pixel: dx = 1 / (K_binned · b Δk)
+    assert ds.pixel_size_A == pytest.approx(real_space_pixel_A(16, EXPERIMENT.pixel_invA * 2))
+
+
+def test_zarr_group_and_array_round_trip(sim, tmp_path):
+    store = tmp_path / "group.zarr"
+    group = zarr.create_group(store=str(store))
+    group.create_array("scan/datacube", data=np.asarray(sim.patterns), chunks=(4, 16, K, K))
+    group.create_array("scan/positions_nominal", data=np.asarray(sim.positions_nominal_A))
+    group.create_array("scan/positions_true", data=np.asarray(sim.positions_true_A))
+    data = DataConfig(dataset_path="scan/datacube", positions_path="scan/positions_nominal")
+    assert detect_format(store) is DataFormat.ZARR
+    info = probe_file(store, data)
+    assert (info.format, info.positions_in_file, info.true_positions_in_file) == (
+        "zarr",
+        True,
+        True,
+    )
+    ds = load_dataset(store, data, EXPERIMENT)
+    np.testing.assert_array_equal(_detector_layout(ds), _frames(sim))
+    np.testing.assert_array_equal(ds.positions_true_A, sim.positions_true_A)
+
+    array_store = tmp_path / "array.zarr"
+    arr = zarr.create_array(
+        store=str(array_store), shape=(256, K, K), chunks=(32, K, K), dtype="float32"
+    )
+    arr[...] = _frames(sim)
+    ds = load_dataset(array_store, DataConfig(scan_shape=(16, 16)), EXPERIMENT)
+    np.testing.assert_array_equal(_detector_layout(ds), _frames(sim))
+
+
+@pytest.mark.parametrize(("depth", "pad"), [("U16", b"\x00"), ("U08", b" "), ("U32", b"\x00")])
+def test_mib_round_trip(counts, tmp_path, depth, pad):
+    frames = _frames(counts)
+    if depth == "U08":
+        frames = np.minimum(frames, 255)
+    path = tmp_path / "scan.mib"
+    path.write_bytes(_mib(frames, depth=depth, pad=pad))
+    assert detect_format(path) is DataFormat.MIB
+    info = probe_file(path, DataConfig(scan_shape=(16, 16)))
+    assert (info.format, info.n_frames, info.detector_shape) == ("mib", 256, (K, K))
+    ds = load_dataset(path, DataConfig(scan_shape=(16, 16)), EXPERIMENT)
+    np.testing.assert_array_equal(_detector_layout(ds), frames)
+
+
+def test_mib_quad_header_and_non_square_frames(tmp_path):
+    frames = np.arange(4 * 16 * 24, dtype=np.uint16).reshape(4, 16, 24) + 1
+    path = tmp_path / "quad.mib"
+    path.write_bytes(_mib(frames, header_bytes=768))
+    header = parse_mib_header(path.read_bytes()[:768])
+    assert (header.header_bytes, header.width, header.height) == (768, 24, 16)
+    info = probe_file(path, DataConfig(scan_shape=(2, 2)))
+    assert info.detector_shape == (16, 24)
+    with pytest.raises(DatasetError, match="detector_crop_px"):
+        load_dataset(path, DataConfig(scan_shape=(2, 2)), EXPERIMENT)
+    ds = load_dataset(path, DataConfig(scan_shape=(2, 2), detector_crop_px=16), EXPERIMENT)
+    np.testing.assert_array_equal(_detector_layout(ds), frames[:, :, 4:20])
+
+
+def test_chunked_pass_matches_and_reports_across_chunks(sim, tmp_path, monkeypatch):
+    path = tmp_path / "cube.npy"
+    cube = np.array(sim.patterns)
+    np.save(path, cube)
+    monkeypatch.setattr(load_module, "_CHUNK_BYTES", 1)  # one scan row per chunk
+    ds = load_dataset(path, DataConfig(), EXPERIMENT)
+    np.testing.assert_array_equal(_detector_layout(ds), _frames(sim))
+    cube[9, 3, 5, 5] = np.nan
+    cube[12, 0, 1, 1] = np.inf
+    cube[9, 4, 0, 0] = np.nan
+    np.save(path, cube)
+    with pytest.raises(DatasetError) as exc:
+        load_dataset(path, DataConfig(), EXPERIMENT)
+    message = str(exc.value)
+    assert "3 non-finite values" in message
+    assert "in 3 of 256 patterns" in message
+    assert "file frame 147 (scan iy=9, ix=3)" in message
+
+
+# ---- the shared multislice data ---------------------------------------------------------------
+def test_shared_dataset_loads_with_its_positions(shared_mixture_path):
+    info = probe_file(shared_mixture_path, DataConfig())
+    assert (info.n_frames, info.scan_shape, info.detector_shape) == (1024, (32, 32), (64, 64))
+    assert info.positions_in_file
+    assert info.true_positions_in_file
+    json.dumps(info.as_dict())
+    experiment = EXPERIMENT.model_copy(update={"detector_pixel_mrad": 1.897512071906628})
+    ds = load_dataset(
+        shared_mixture_path, DataConfig(positions_path="positions_nominal"), experiment
+    )
+    with h5py.File(shared_mixture_path, "r") as f:
+        cube = f["datacube"][()]
+        nominal = f["positions_nominal"][()]
+        true = f["positions_true"][()]
+    assert ds.patterns.shape == (1024, 64, 64)
+    np.testing.assert_array_equal(_detector_layout(ds), cube.reshape(1024, 64, 64))
+    np.testing.assert_array_equal(ds.positions_nominal_A, nominal)
+    np.testing.assert_array_equal(ds.positions_true_A, true)
+    assert ds.pixel_size_A == pytest.approx(0.343848, abs=1e-6)  # the README's value
+    # from the raster: the same grid, centred on the origin; true positions follow the frame
+    raster = load_dataset(shared_mixture_path, DataConfig(), experiment)
+    shift = nominal.mean(axis=0)
+    np.testing.assert_allclose(raster.positions_nominal_A, nominal - shift, atol=1e-9)
+    np.testing.assert_allclose(raster.positions_true_A, true - shift, atol=1e-9)
+
+
+# ---- errors: every one names the thing and the fix --------------------------------------------
+def _error(path, data=None, experiment=EXPERIMENT):
+    with pytest.raises(DatasetError) as exc:
+        load_dataset(path, data or DataConfig(), experiment)
+    return str(exc.value)
+
+
+def test_missing_and_empty_files(tmp_path):
+    assert "no such file" in _error(tmp_path / "nope.h5")
+    with pytest.raises(DatasetError, match="no such file"):
+        probe_file(tmp_path / "nope.h5", DataConfig())
+    (tmp_path / "empty.h5").write_bytes(b"")
+    assert "empty (0 bytes)" in _error(tmp_path / "empty.h5")
+    (tmp_path / "junk.h5").write_bytes(b"hello world, not a dataset")
+    message = _error(tmp_path / "junk.h5")
+    assert "hdf5" in message
+    assert "signature is missing" in message
+    (tmp_path / "dir").mkdir()
+    assert "no zarr.json" in _error(tmp_path / "dir")
+
+
+def test_truncated_hdf5_names_the_byte_offsets(sim, tmp_path):
+    path = write_simulation_h5(sim, tmp_path / "sim.h5")
+    full = path.read_bytes()
+    cut = tmp_path / "cut.h5"
+    cut.write_bytes(full[: len(full) // 2])
+    message = _error(cut)
+    assert "truncated HDF5" in message
+    assert f"byte offset {len(full) // 2}" in message
+    assert str(len(full)) in message
+
+
+def test_truncated_npy_names_the_byte_offset(sim, tmp_path):
+    path = tmp_path / "cube.npy"
+    np.save(path, np.asarray(sim.patterns))
+    full = path.read_bytes()
+    path.write_bytes(full[:100_000])
+    message = _error(path)
+    assert "truncated .npy" in message
+    assert "ends at byte offset 100000" in message
+    assert f"should be {len(full)} bytes" in message
+    path.write_bytes(full[:20])
+    assert "header" in _error(path)
+
+
+def test_truncated_and_corrupt_mib_name_frame_and_offset(counts, tmp_path):
+    frames = _frames(counts)[:8]
+    raw = _mib(frames)
+    record = 384 + K * K * 2
+    path = tmp_path / "cut.mib"
+    path.write_bytes(raw[: 5 * record + 1000])
+    message = _error(path, DataConfig(scan_shape=(2, 4)))
+    assert "truncated" in message
+    assert f"frame 5, which starts at byte offset {5 * record}" in message
+    corrupt = bytearray(raw)
+    corrupt[3 * record : 3 * record + 4] = b"XXXX"
+    path.write_bytes(bytes(corrupt))
+    message = _error(path, DataConfig(scan_shape=(2, 4)))
+    assert f"frame 3 (byte offset {3 * record})" in message
+    other = bytearray(raw)
+    other[6 * record : 6 * record + 384] = _mib(frames[:1], depth="U16")[:384].replace(
+        b",0048,0048,", b",0048,0047,"
+    )
+    path.write_bytes(bytes(other))
+    assert "frame 6" in _error(path, DataConfig(scan_shape=(2, 4)))
+
+
+def test_mib_raw_and_unknown_depths_are_refused(tmp_path):
+    frames = np.ones((2, 16, 16), dtype=np.uint16)
+    path = tmp_path / "raw.mib"
+    path.write_bytes(_mib(frames, depth="R64"))
+    assert "R64" in _error(path, DataConfig(scan_shape=(1, 2)))
+    path.write_bytes(_mib(frames, depth="U01"))
+    assert "U01" in _error(path, DataConfig(scan_shape=(1, 2)))
+    path.write_bytes(_mib(frames, width=60000, height=60000))
+    assert "truncated or mixed" in _error(path, DataConfig(scan_shape=(1, 2)))
+    with pytest.raises(DatasetError, match="positions"):
+        probe_file(path, DataConfig(positions_path="p"))
+
+
+def test_missing_dataset_lists_what_exists(sim, tmp_path):
+    path = write_simulation_h5(sim, tmp_path / "sim.h5")
+    message = _error(path, DataConfig(dataset_path="/data/cube"))
+    assert "'/data/cube' does not exist" in message
+    assert "/datacube (16, 16, 48, 48) float32" in message
+    assert "/positions_true (256, 2) float64" in message
+    assert "is a group" in _error(path, DataConfig(dataset_path="errors"))
+    store = tmp_path / "g.zarr"
+    zarr.create_group(store=str(store)).create_array("frames", data=np.zeros((4, 8, 8)))
+    message = _error(store, DataConfig(scan_shape=(2, 2)))
+    assert "'datacube' does not exist" in message
+    assert "frames (4, 8, 8)" in message
+
+
+def test_missing_or_bad_positions(sim, tmp_path):
+    path = write_simulation_h5(sim, tmp_path / "sim.h5")
+    assert "positions_path 'pos'" in _error(path, DataConfig(positions_path="pos"))
+    with h5py.File(path, "a") as f:
+        f["bad"] = np.zeros((255, 2))
+        f["nan"] = np.full((256, 2), np.nan)
+    assert "shape (255, 2); need (256, 2)" in _error(path, DataConfig(positions_path="bad"))
+    assert "non-finite" in _error(path, DataConfig(positions_path="nan"))
+    npy = tmp_path / "cube.npy"
+    np.save(npy, np.asarray(sim.patterns))
+    assert "one array" in _error(npy, DataConfig(positions_path="positions_nominal"))
+
+
+@pytest.mark.parametrize(
+    ("array", "expected"),
+    [
+        (np.zeros((64, 64), np.float32), "rank 2"),
+        (np.zeros((2, 2, 2, 16, 16), np.float32), "rank 5"),
+        (np.zeros((4, 16, 16), np.complex64), "dtype complex64"),
+        (np.zeros((4, 2, 2), np.float32), "2×2 pixels are out of range"),
+    ],
+)
+def test_wrong_rank_dtype_and_absurd_detectors(tmp_path, array, expected):
+    path = tmp_path / "bad.npy"
+    np.save(path, array)
+    assert expected in _error(path, DataConfig(scan_shape=(2, 2)))
+    h5 = tmp_path / "bad.h5"
+    with h5py.File(h5, "w") as f:
+        f["datacube"] = array
+    assert expected in _error(h5, DataConfig(scan_shape=(2, 2)))
+
+
+def test_absurd_frame_counts_and_sizes(tmp_path):
+    path = tmp_path / "huge.h5"
+    with h5py.File(path, "w") as f:  # chunked and never written: the file stays small
+        f.create_dataset("datacube", shape=(2**27, 16, 16), dtype="f4", chunks=(1, 16, 16))
+        f.create_dataset("big", shape=(2**18, 256, 64, 64), dtype="f4", chunks=(1, 1, 64, 64))
+    assert "claims 134217728 frames" in _error(path, DataConfig(scan_shape=(2**13, 2**14)))
+    message = _error(path, DataConfig(dataset_path="big"))
+    assert "loading needs 1024.0 GiB" in message
+    assert "detector_bin" in message
+
+
+def test_nan_inf_and_empty_patterns(counts, tmp_path):
+    cube = np.array(counts.patterns)  # Poisson counts, ~9000 per pattern
+    path = tmp_path / "cube.npy"
+    cube[2, 5, 10, 10] = np.inf
+    cube[7, 1, 0, 0:4] = np.nan
+    np.save(path, cube)
+    message = _error(path)
+    assert "5 non-finite values (NaN or Inf) in 2 of 256 patterns" in message
+    assert "file frame 37 (scan iy=2, ix=5)" in message
+    cube = np.array(counts.patterns)
+    cube[3, 4] = 0.0
+    np.save(path, cube)
+    message = _error(path)
+    assert "1 of 256 patterns are entirely zero" in message
+    assert "file frame 52 (scan iy=3, ix=4)" in message
+    assert "frame_offset" in message
+    np.save(path, np.zeros_like(cube))
+    assert "every pattern is zero" in _error(path)
+
+
+def test_an_empty_pattern_is_kept_at_very_low_dose(make_simulation, tmp_path):
+    low = np.array(make_simulation(ErrorCase.NONE, scan_shape=(4, 4), dose=50.0).patterns)
+    low[0, 0] = 0.0  # 4.5 electrons per position: an empty pattern is plausible
+    path = tmp_path / "low.npy"
+    np.save(path, low)
+    ds = load_dataset(path, DataConfig(), EXPERIMENT)
+    assert ds.patterns[0].sum() == 0
+
+
+def test_scan_shape_mismatch_suggests_shapes_and_offset(sim, tmp_path):
+    path = tmp_path / "stack.npy"
+    frames = _frames(sim)
+    np.save(path, frames)
+    message = _error(path, DataConfig(scan_shape=(15, 16)))
+    assert "needs 240 frames but the file has 256" in message
+    assert "16×16" in message
+    assert "8×32" in message
+    assert "data.frame_offset = 16" in message
+    assert "set data.scan_shape" in _error(path)
+    assert probe_file(path, DataConfig()).scan_shape is None
+    np.save(path, np.concatenate([frames[:6], frames]))
+    assert "data.frame_offset = 6" in _error(path, DataConfig(scan_shape=(16, 16)))
+    cube = tmp_path / "cube.npy"
+    np.save(cube, np.asarray(sim.patterns))
+    assert "needs 240 frames" in _error(cube, DataConfig(scan_shape=(16, 15)))
+
+
+def test_impossible_offsets_crops_and_bins(sim, tmp_path):
+    path = tmp_path / "cube.npy"
+    np.save(path, np.asarray(sim.patterns))
+    assert "skips every one" in _error(path, DataConfig(frame_offset=256))
+    assert "leaves no columns" in _error(path, DataConfig(flyback_columns=16))
+    assert "larger than the 48×48" in _error(path, DataConfig(detector_crop_px=64))
+    assert "does not divide" in _error(path, DataConfig(detector_bin=5))
+
+
+def test_hdf5_data_outside_the_file_is_refused(sim, tmp_path):
+    target = write_simulation_h5(sim, tmp_path / "sim.h5")
+    linked = tmp_path / "linked.h5"
+    with h5py.File(linked, "w") as f:
+        f["datacube"] = h5py.ExternalLink(str(target), "/datacube")
+    assert "external link" in _error(linked)
+    raw = tmp_path / "raw.bin"
+    np.asarray(sim.patterns).tofile(raw)
+    external = tmp_path / "external.h5"
+    with h5py.File(external, "w") as f:
+        f.create_dataset(
+            "datacube",
+            shape=(16, 16, K, K),
+            dtype="f4",
+            external=[(str(raw), 0, h5py.h5f.UNLIMITED)],
+        )
+    assert "outside the file" in _error(external)
+
+
+def test_corrupt_zarr_chunk_names_the_frames(sim, tmp_path):
+    store = tmp_path / "c.zarr"
+    arr = zarr.create_array(store=str(store), shape=(256, K, K), chunks=(64, K, K), dtype="f4")
+    arr[...] = _frames(sim)
+    chunk = next(p for p in (store / "c").rglob("*") if p.is_file())
+    chunk.write_bytes(chunk.read_bytes()[:100])
+    message = _error(store, DataConfig(scan_shape=(16, 16)))
+    assert "cannot read frames" in message
+    assert "re-copy" in message
+
+
+def test_explicit_format_mismatch_is_named(sim, tmp_path):
+    path = tmp_path / "cube.npy"
+    np.save(path, np.asarray(sim.patterns))
+    assert "not an HDF5 file" in _error(path, DataConfig(format=DataFormat.HDF5))
+    assert "not a Merlin" in _error(path, DataConfig(format=DataFormat.MIB, scan_shape=(16, 16)))
+    assert "is a directory" in _error(tmp_path, DataConfig(format=DataFormat.NPY))
+
+
+def test_simulated_file_roundtrip_through_simulate_cli_layout(tmp_path):
+    # The same seed gives the same file content through write_simulation_h5.
+    params = SimulationParams(scan_shape=(4, 4), detector_px=48)
+    a = simulate(ErrorCase.MIXTURE, params, np.random.default_rng(9))
+    path = write_simulation_h5(a, tmp_path / "a.h5")
+    with h5py.File(path, "r") as f:
+        np.testing.assert_array_equal(f["datacube"][()], a.patterns)
+        np.testing.assert_array_equal(f["errors/line_A"][()], a.errors.line_A)
+        assert f.attrs["rms_nominal_error_A"] > 0
+    assert not any(p.name.endswith(".tmp") for p in tmp_path.iterdir())

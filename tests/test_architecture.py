@@ -1,0 +1,64 @@
+"""The layout's dependency rules (DESIGN.md §2), checked on the import graph of the source."""
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+WEB = {"fastapi", "starlette", "uvicorn", "httpx", "aiohttp", "flask"}
+
+
+def _imports(package: str) -> dict[Path, set[str]]:
+    """Top-level and function-level imports of every module in ``package``."""
+    found: dict[Path, set[str]] = {}
+    for path in (ROOT / package).rglob("*.py"):
+        names: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.Import):
+                names.update(alias.name for alias in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names.add(node.module)
+        found[path] = names
+    return found
+
+
+def _roots(names: set[str]) -> set[str]:
+    return {name.split(".")[0] for name in names}
+
+
+def test_core_imports_no_service_worker_client_or_web_framework():
+    for path, names in _imports("icgd_core").items():
+        bad = _roots(names) & ({"worker", "service", "icgd"} | WEB)
+        assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"
+
+
+def test_store_imports_only_stdlib_and_driver():
+    allowed = set(sys.stdlib_module_names) | {"psycopg", "worker"}
+    for path, names in _imports("worker/store").items():
+        bad = {n for n in names if n.split(".")[0] not in allowed}
+        bad |= {n for n in names if n.startswith("worker.") and not n.startswith("worker.store")}
+        assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"
+
+
+def test_service_uses_only_the_store_from_worker():
+    for path, names in _imports("service").items():
+        bad = {n for n in names if n.split(".")[0] == "worker" and not n.startswith("worker.store")}
+        assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"
+
+
+@pytest.mark.parametrize("module", ["icgd", "icgd.client", "icgd.cli"])
+def test_client_imports_light(module):
+    """Importing the client (and building the CLI) loads neither FastAPI nor the numerics."""
+    code = (
+        "import sys, importlib; importlib.import_module(sys.argv[1]);"
+        "import icgd.cli as c; c._parser();"
+        "heavy = {'fastapi', 'starlette', 'numpy', 'scipy', 'icgd_core', 'zarr', 'h5py'};"
+        "print(sorted(heavy & {m.split('.')[0] for m in sys.modules}))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, module], capture_output=True, text=True, check=True
+    )
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
