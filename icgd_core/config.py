@@ -204,8 +204,8 @@ class EngineConfig(_Strict):
 
     alpha: Annotated[float, Field(gt=0, le=2)] = 1.0
     """ePIE object step size α; (0, 2]."""
-    beta: Annotated[float, Field(ge=0, le=2)] = 1.0
-    """ePIE probe step size β; 0 keeps the probe fixed; [0, 2]."""
+    beta: Annotated[float, Field(ge=0, le=2)] = 0.2
+    """ePIE probe step size β; 0 keeps the probe fixed; [0, 2] (dense scans want ≤ 0.25)."""
     probe_update_start: Annotated[int, Field(ge=0)] = 1
     """First iteration at which the probe is updated."""
     batch_size: Annotated[int, Field(ge=1, le=65536)] | None = None

@@ -30,7 +30,7 @@ from icgd_core.constraints import (
     line_component,
     lpf_component,
 )
-from icgd_core.engine import EpiePlan, epie_iteration, initial_state
+from icgd_core.engine import EpiePlan, ensure_margin, epie_iteration, initial_state
 from icgd_core.io import Dataset
 from icgd_core.workflow_types import (
     ProgressReport,
@@ -50,6 +50,7 @@ __all__ = [
 ]
 
 _SHIFT_CLASSES = ("affine", "line", "lpf", "hpf", "unconstrained")
+_MARGIN_PX = 2  # object pixels kept free beyond every window, so moving positions stay inside
 
 
 def stage_plan(config: ReconstructionConfig) -> tuple[tuple[Stage, int, int], ...]:
@@ -216,11 +217,15 @@ class _Run:
         )
         self.shifts["hpf"] = d_hpf
         before = self.state.positions_A
-        self.state = dataclasses.replace(
-            self.state,
-            object=saved["object"].copy(),
-            probe=saved["probe"].copy(),
-            positions_A=saved["positions_A"] + d_hpf,
+        self.state = ensure_margin(
+            dataclasses.replace(
+                self.state,
+                object=saved["object"].copy(),
+                probe=saved["probe"].copy(),
+                object_origin_A=saved["object_origin_A"],
+                positions_A=saved["positions_A"] + d_hpf,
+            ),
+            _MARGIN_PX,
         )
         return self.state.positions_A - before
 
@@ -234,6 +239,7 @@ class _Run:
                 "object": self.state.object.copy(),
                 "probe": self.state.probe.copy(),
                 "positions_A": self.state.positions_A.copy(),
+                "object_origin_A": np.array(self.state.object_origin_A),
             }
         restart_update = np.zeros_like(self.state.positions_A)
         if stage is Stage.STAGE4 and stage_iteration == 0 and self.saved_b is not None:
@@ -259,8 +265,9 @@ class _Run:
                 self.shifts["unconstrained"] += d
             else:
                 raise ValueError(f"unknown mode {mode!r}")
-            self.state = dataclasses.replace(
-                self.state, positions_A=self.state.positions_A + update
+            self.state = ensure_margin(
+                dataclasses.replace(self.state, positions_A=self.state.positions_A + update),
+                _MARGIN_PX,
             )
         update = update + restart_update
         self.error.append(float(result.error))

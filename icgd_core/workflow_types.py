@@ -37,7 +37,8 @@ _TITLES = {
 class ProgressReport:
     """One iteration's report to the caller's callback.
 
-    ``iteration`` counts from 0 over the whole run; ``stage_iteration`` within the stage. The
+    ``iteration`` is the 0-based index (over the whole run) of the iteration just done;
+    ``stage_iteration`` counts the iterations done in this stage (1 to its total). The
     error is Σ(|Ψ|−√I)²/ΣI; ``position_update_rms_A`` is the RMS length of the position update
     applied in this iteration (Å).
     """

@@ -1,0 +1,92 @@
+"""Centre-of-mass (CoM) maps of diffraction patterns, in 1/Å.
+
+For a thin phase object the CoM of the whole pattern is
+``(1/2π) ∫ |P(r − r_p)|² ∇φ(r) dr / ∫ |P|²`` (spatial frequencies in cycles/Å, numpy's FFT
+sign): the gradient of the probe-smoothed phase at the probe position, pointing up the
+phase, towards atom columns. A bright-field mask (``mask_radius_invA``) keeps only the disc,
+which cuts shot noise from the dark field at the price of exactness.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+import numpy as np
+
+__all__ = ["PatternLayout", "com_maps"]
+
+_CHUNK_ELEMENTS = 2**24  # float64 working set per chunk: 128 MiB
+
+
+class PatternLayout(StrEnum):
+    """Where zero spatial frequency sits in a pattern."""
+
+    NUMPY = "numpy"
+    """Pixel ``(0, 0)`` (ifftshifted, the engine's layout after loading)."""
+    DETECTOR = "detector"
+    """Pixel ``(K // 2, K // 2)`` (fftshifted, as detectors record)."""
+
+
+def _frequencies_invA(size: int, pixel_invA: float, layout: PatternLayout) -> np.ndarray:
+    if layout is PatternLayout.NUMPY:
+        return np.fft.fftfreq(size, d=1.0 / (size * pixel_invA))
+    elif layout is PatternLayout.DETECTOR:
+        return (np.arange(size) - size // 2) * pixel_invA
+    else:
+        raise ValueError(f"layout: unknown pattern layout {layout!r}")
+
+
+def com_maps(
+    patterns: np.ndarray,
+    scan_shape: tuple[int, int],
+    pixel_invA: float,
+    *,
+    layout: PatternLayout = PatternLayout.NUMPY,
+    mask_radius_invA: float | None = None,
+) -> np.ndarray:
+    """CoM ``(Ny, Nx, 2)`` float64 of ``(k_y, k_x)`` in 1/Å, one per scan point.
+
+    ``patterns``: ``(N, Ky, Kx)`` or ``(Ny, Nx, Ky, Kx)`` intensities in scan order
+    (``n = iy * Nx + ix``); ``pixel_invA``: detector pixel in 1/Å; ``layout``: where zero
+    frequency is; ``mask_radius_invA``: if given, only pixels with ``|k| ≤`` it count.
+    The input is read in chunks and never copied whole.
+    """
+    data = np.asarray(patterns)
+    ny, nx = (int(v) for v in scan_shape)
+    if data.ndim == 4:
+        if data.shape[:2] != (ny, nx):
+            raise ValueError(
+                f"patterns: scan axes {data.shape[:2]} differ from scan_shape {(ny, nx)}"
+            )
+        data = data.reshape(ny * nx, *data.shape[2:])
+    if data.ndim != 3 or data.shape[0] != ny * nx:
+        raise ValueError(
+            f"patterns: expected (N, K, K) with N = Ny·Nx = {ny * nx} or (Ny, Nx, K, K), "
+            f"got shape {np.shape(patterns)}"
+        )
+    if not pixel_invA > 0:
+        raise ValueError(f"pixel_invA: must be > 0, got {pixel_invA}")
+    ky = _frequencies_invA(data.shape[1], pixel_invA, layout)
+    kx = _frequencies_invA(data.shape[2], pixel_invA, layout)
+    mask = None
+    if mask_radius_invA is not None:
+        if not mask_radius_invA > 0:
+            raise ValueError(f"mask_radius_invA: must be > 0, got {mask_radius_invA}")
+        mask = (ky[:, None] ** 2 + kx[None, :] ** 2 <= mask_radius_invA**2).astype(np.float64)
+    com = np.empty((data.shape[0], 2), dtype=np.float64)
+    step = max(1, _CHUNK_ELEMENTS // (data.shape[1] * data.shape[2]))
+    for start in range(0, data.shape[0], step):
+        chunk = data[start : start + step].astype(np.float64)
+        if mask is not None:
+            chunk *= mask
+        total = chunk.sum(axis=(1, 2))
+        bad = np.flatnonzero(~(total > 0) | ~np.isfinite(total))
+        if bad.size:
+            n = start + int(bad[0])
+            raise ValueError(
+                f"patterns: pattern {n} (iy={n // nx}, ix={n % nx}) has a total intensity of "
+                f"{total[bad[0]]} inside the mask; every pattern needs positive, finite counts"
+            )
+        com[start : start + step, 0] = chunk.sum(axis=2) @ ky / total
+        com[start : start + step, 1] = chunk.sum(axis=1) @ kx / total
+    return com.reshape(ny, nx, 2)

@@ -1,0 +1,32 @@
+"""The batched ePIE engine with the conventional GD position update (DESIGN.md §4.1–4.2)."""
+
+from .batches import make_batches, windows_disjoint
+from .epie import EpiePlan, IterationResult, epie_iteration
+from .gradient import gd_step, gradient_terms
+from .grid import HALO_PX, ObjectGrid, Windows, check_inside, object_grid, windows
+from .metrics import fourier_error, phase_correlation, remove_plane, scan_mask
+from .state import EngineState, ensure_margin, initial_object, initial_state
+
+__all__ = [
+    "HALO_PX",
+    "EngineState",
+    "EpiePlan",
+    "IterationResult",
+    "ObjectGrid",
+    "Windows",
+    "check_inside",
+    "ensure_margin",
+    "epie_iteration",
+    "fourier_error",
+    "gd_step",
+    "gradient_terms",
+    "initial_object",
+    "initial_state",
+    "make_batches",
+    "object_grid",
+    "phase_correlation",
+    "remove_plane",
+    "scan_mask",
+    "windows",
+    "windows_disjoint",
+]

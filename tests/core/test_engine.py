@@ -1,0 +1,452 @@
+"""The batched ePIE engine: conventions, batching, an oracle pass, reconstruction quality."""
+
+import dataclasses
+
+import h5py
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from icgd_core.config import (
+    ConfigError,
+    DataConfig,
+    Device,
+    EngineConfig,
+    ExperimentConfig,
+    PositionsConfig,
+    Precision,
+)
+from icgd_core.engine import (
+    HALO_PX,
+    EngineState,
+    EpiePlan,
+    check_inside,
+    ensure_margin,
+    epie_iteration,
+    fourier_error,
+    gd_step,
+    initial_state,
+    make_batches,
+    object_grid,
+    phase_correlation,
+    scan_mask,
+    windows,
+    windows_disjoint,
+)
+from icgd_core.physics import Aberrations, fourier_shift, make_probe, wavelength_A
+from icgd_core.simulate import ErrorCase, SimulationParams, simulate
+
+# -- a small sparse problem whose windows fall into many-position batches --------------------
+
+K_SMALL = 32
+PIXEL_A = 0.4
+MULTISLICE_ITERATIONS = 30
+
+
+def _sparse_problem(seed: int = 0, step_px: float = 14.0, n_side: int = 5):
+    """Random smooth object, physical probe, 5×5 positions 14 px apart (sub-pixel jitter).
+
+    Patterns are computed with :func:`fourier_shift` (independent of the engine's ramps).
+    """
+    rng = np.random.default_rng(seed)
+    pixel_invA = 1.0 / (K_SMALL * PIXEL_A)
+    semiangle = 8.0 * pixel_invA * wavelength_A(80e3) * 1e3  # an 8-pixel aperture
+    probe = make_probe(K_SMALL, 80e3, semiangle, pixel_invA, Aberrations(C10_A=-40.0),
+                       total_intensity=1.0)
+    iy, ix = np.meshgrid(np.arange(n_side), np.arange(n_side), indexing="ij")
+    positions = np.stack([iy.ravel(), ix.ravel()], axis=1) * step_px * PIXEL_A
+    positions += rng.uniform(-0.5, 0.5, positions.shape) * PIXEL_A
+    grid = object_grid(positions, PIXEL_A, K_SMALL, margin_px=3)
+    smooth = np.fft.ifft2(np.fft.fft2(rng.normal(size=grid.shape))
+                          * np.exp(-0.5 * (np.hypot(*np.meshgrid(
+                              np.fft.fftfreq(grid.shape[0]), np.fft.fftfreq(grid.shape[1]),
+                              indexing="ij")) / 0.08) ** 2)).real
+    truth = np.exp(1j * 0.5 * smooth / smooth.std()).astype(np.complex64)
+    win = windows(positions, grid.origin_A, PIXEL_A, K_SMALL)
+    patterns = np.empty((positions.shape[0], K_SMALL, K_SMALL), np.float32)
+    for n, ((y, x), frac) in enumerate(zip(win.starts, win.fractions, strict=True)):
+        psi = fourier_shift(probe, tuple(frac)) * truth[y : y + K_SMALL, x : x + K_SMALL]
+        patterns[n] = np.abs(np.fft.fft2(psi, norm="ortho")) ** 2
+    start = EngineState(np.ones(grid.shape, np.complex64), probe, positions, grid.origin_A,
+                        PIXEL_A)
+    return patterns, start, truth
+
+
+def _reference_pass(state: EngineState, amplitudes, batches, alpha, beta, *, update_object,
+                    update_probe):
+    """Plain float64 ePIE + EQ5 sums, one position at a time within each batch."""
+    obj = state.object.astype(np.complex128)
+    probe = state.probe.astype(np.complex128)
+    k = probe.shape[0]
+    c = (state.positions_A - state.object_origin_A) / state.pixel_size_A
+    starts = np.floor(c).astype(int) - k // 2
+    frac = c - np.floor(c)
+    peak_probe = np.max(np.abs(probe)) ** 2
+    n = len(amplitudes)
+    num, den = np.zeros((n, 2)), np.zeros((n, 2))
+    error = 0.0
+    for batch in batches:
+        object_updates, probe_update = [], np.zeros_like(probe)
+        for i in batch:
+            y, x = starts[i]
+            patch = obj[y : y + k, x : x + k].copy()
+            shifted = fourier_shift(probe, tuple(frac[i]))
+            psi = shifted * patch
+            big_psi = np.fft.fft2(psi, norm="ortho")
+            error += np.sum((np.abs(big_psi) - amplitudes[i]) ** 2)
+            chi = np.fft.ifft2(amplitudes[i] * np.exp(1j * np.angle(big_psi)), norm="ortho") - psi
+            halo = obj[y - 1 : y + k + 1, x - 1 : x + k + 1]
+            for axis, derivative in enumerate(
+                ((halo[2:, 1:-1] - halo[:-2, 1:-1]) / 2, (halo[1:-1, 2:] - halo[1:-1, :-2]) / 2)
+            ):
+                g = shifted * derivative
+                num[i, axis] = np.sum(np.conj(g) * chi).real
+                den[i, axis] = np.sum(np.abs(g) ** 2)
+            object_updates.append((y, x, alpha * np.conj(shifted) * chi / peak_probe))
+            probe_update += beta * fourier_shift(np.conj(patch) * chi, tuple(-frac[i])) / (
+                np.max(np.abs(patch)) ** 2
+            )
+        if update_object:
+            for y, x, update in object_updates:
+                obj[y : y + k, x : x + k] += update
+        if update_probe:
+            probe += probe_update
+    return obj, probe, error / np.sum(amplitudes**2), num, den
+
+
+@pytest.fixture(scope="module")
+def sparse():
+    patterns, start, truth = _sparse_problem()
+    return patterns, start, truth, EpiePlan(patterns, EngineConfig())
+
+
+# -- conventions ------------------------------------------------------------------------------
+
+
+def test_window_starts_and_fractions_follow_the_conventions():
+    origin = np.array([-3.0, 2.0])
+    pixel = 0.5
+    c = np.array([[40.25, 17.0], [40.999, 16.5]])
+    positions = origin + c * pixel
+    win = windows(positions, origin, pixel, 16)
+    np.testing.assert_array_equal(win.starts, np.floor(c).astype(int) - 8)
+    np.testing.assert_allclose(win.fractions, c - np.floor(c), atol=1e-9)
+
+
+def test_object_grid_holds_every_window_with_halo_and_margin():
+    rng = np.random.default_rng(1)
+    positions = rng.uniform(-5, 5, (40, 2))
+    grid = object_grid(positions, 0.3, 24, margin_px=4)
+    starts = windows(positions, grid.origin_A, 0.3, 24).starts
+    check_inside(starts, grid.shape, 24)
+    assert starts.min() == 4 + HALO_PX
+    assert np.all(grid.shape - (starts.max(axis=0) + 24 + HALO_PX) == 4)
+    moved = windows(positions + 4 * 0.3, grid.origin_A, 0.3, 24).starts
+    check_inside(moved, grid.shape, 24)  # the margin absorbs 4 px of movement
+    with pytest.raises(ValueError, match=r"positions_A\[\d+\].*larger margin"):
+        check_inside(windows(positions + 6 * 0.3, grid.origin_A, 0.3, 24).starts, grid.shape, 24)
+
+
+def test_ensure_margin_pads_with_ones_and_keeps_pixels_in_place(sparse):
+    _, start, truth, _ = sparse
+    state = dataclasses.replace(start, object=truth)
+    assert ensure_margin(state, 3) is state  # the grid was built with a 3-px margin
+    moved = dataclasses.replace(state, positions_A=state.positions_A + np.array([-2.6, 1.7]))
+    with pytest.raises(ValueError, match="larger margin"):
+        check_inside(windows(moved.positions_A, moved.object_origin_A, PIXEL_A,
+                             K_SMALL).starts, moved.object.shape, K_SMALL)
+    grown = ensure_margin(moved, 3)
+    starts = windows(grown.positions_A, grown.object_origin_A, PIXEL_A, K_SMALL).starts
+    assert starts.min() == 3 + HALO_PX
+    check_inside(starts, grown.object.shape, K_SMALL)
+    offset = np.rint((state.object_origin_A - grown.object_origin_A) / PIXEL_A).astype(int)
+    h, w = truth.shape
+    np.testing.assert_array_equal(grown.object[offset[0] : offset[0] + h,
+                                               offset[1] : offset[1] + w], truth)
+    assert np.sum(grown.object != 1) == np.sum(truth != 1)  # the rest is ones
+
+
+def test_error_metric_matches_an_independent_forward_model(sparse):
+    patterns, start, truth, plan = sparse
+    state = dataclasses.replace(start, object=truth)
+    result = epie_iteration(plan, state, rng=np.random.default_rng(0), update_object=False,
+                            update_probe=False, position_step=None)
+    assert result.error < 1e-10  # the data were made with this object: only round-off
+    offset = dataclasses.replace(state, positions_A=state.positions_A + 0.3 * PIXEL_A)
+    shifted = epie_iteration(plan, offset, rng=np.random.default_rng(0), update_object=False,
+                             update_probe=False, position_step=None)
+    win = windows(offset.positions_A, offset.object_origin_A, PIXEL_A, K_SMALL)
+    model = np.stack([
+        np.abs(np.fft.fft2(fourier_shift(state.probe, tuple(f)) * truth[y : y + K_SMALL,
+                                                                        x : x + K_SMALL],
+                           norm="ortho"))
+        for (y, x), f in zip(win.starts, win.fractions, strict=True)
+    ])
+    expected = fourier_error(np.sqrt(patterns), model)
+    assert expected > 1e-4
+    assert shifted.error == pytest.approx(expected, rel=1e-4)
+
+
+# -- batching ---------------------------------------------------------------------------------
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    points=st.lists(st.tuples(st.integers(0, 300), st.integers(0, 300)), min_size=1,
+                    max_size=60),
+    separation=st.integers(1, 80),
+    max_batch=st.one_of(st.none(), st.integers(1, 7)),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_batches_partition_positions_into_disjoint_windows(points, separation, max_batch, seed):
+    starts = np.array(points, dtype=np.int64)
+    batches = make_batches(starts, separation, np.random.default_rng(seed), max_batch=max_batch)
+    order = np.concatenate(batches)
+    np.testing.assert_array_equal(np.sort(order), np.arange(len(points)))
+    for b in batches:
+        assert windows_disjoint(starts[b], separation)
+        if max_batch is not None:
+            assert b.size <= max_batch
+
+
+def test_batch_count_on_a_sparse_raster_is_near_the_clique_bound():
+    iy, ix = np.meshgrid(np.arange(12), np.arange(12), indexing="ij")
+    starts = np.stack([iy.ravel(), ix.ravel()], axis=1) * 20
+    batches = make_batches(starts, 65, np.random.default_rng(0))
+    # Any 4×4 block of the raster (≤ 60 px apart) conflicts pairwise: at least 16 batches.
+    # The cell colouring with 17-px cells (m = 4) gives one position per cell and 25 colours.
+    assert 16 <= len(batches) <= 25
+
+
+def test_dense_scan_gives_one_position_per_batch_in_random_order():
+    starts = np.random.default_rng(0).integers(0, 20, (50, 2))
+    first = make_batches(starts, 64, np.random.default_rng(5))
+    again = make_batches(starts, 64, np.random.default_rng(5))
+    other = make_batches(starts, 64, np.random.default_rng(6))
+    assert all(b.size == 1 for b in first)
+    assert len(first) == 50
+    assert [int(b[0]) for b in first] == [int(b[0]) for b in again]
+    assert [int(b[0]) for b in first] != [int(b[0]) for b in other]
+
+
+# -- one pass against the plain reference -----------------------------------------------------
+
+
+@pytest.mark.parametrize("batched", [True, False], ids=["batched", "one-per-batch"])
+def test_pass_matches_the_reference(sparse, batched):
+    patterns, start, truth, plan = sparse
+    rng = np.random.default_rng(2)
+    state = dataclasses.replace(start, object=(0.5 * truth + 0.5).astype(np.complex64))
+    starts = windows(state.positions_A, state.object_origin_A, PIXEL_A, K_SMALL).starts
+    batches = make_batches(starts, K_SMALL + HALO_PX, rng)
+    if batched:
+        assert max(b.size for b in batches) > 1
+    else:
+        batches = [np.array([i]) for b in batches for i in b]
+    result = epie_iteration(plan, state, rng=rng, update_object=True, update_probe=True,
+                            position_step=PositionsConfig(max_step_px=None), batches=batches)
+    obj, probe, error, num, den = _reference_pass(
+        state, np.sqrt(patterns.astype(np.float64)), batches, plan.alpha, plan.beta,
+        update_object=True, update_probe=True,
+    )
+    object_change = np.max(np.abs(obj - state.object))
+    probe_change = np.max(np.abs(probe - state.probe))
+    # float32 engine against float64 reference: agreement to ~1e-5 of the updates' size
+    assert np.max(np.abs(result.state.object - obj)) < 1e-4 * object_change
+    assert np.max(np.abs(result.state.probe - probe)) < 1e-4 * probe_change
+    assert result.error == pytest.approx(error, rel=1e-5)
+    expected = gd_step(num, den, PositionsConfig(max_step_px=None)) * PIXEL_A
+    np.testing.assert_allclose(result.shifts_A, expected, rtol=1e-3,
+                               atol=1e-4 * np.abs(expected).max())
+
+
+def test_batched_object_update_equals_sequential(sparse):
+    patterns, start, _, plan = sparse
+    rng = np.random.default_rng(4)
+    starts = windows(start.positions_A, start.object_origin_A, PIXEL_A, K_SMALL).starts
+    batches = make_batches(starts, K_SMALL + HALO_PX, rng)
+    assert len(batches) < len(patterns)
+    sequential = [np.array([i]) for b in batches for i in b]
+    states = {}
+    for name, order in (("batched", batches), ("sequential", sequential)):
+        state, shifts = start, []
+        for _ in range(2):
+            result = epie_iteration(plan, state, rng=rng, update_object=True,
+                                    update_probe=False, position_step=PositionsConfig(),
+                                    batches=order)
+            state = result.state
+            shifts.append(result.shifts_A)
+        states[name] = (state, np.array(shifts))
+    a, b = states["batched"][0].object, states["sequential"][0].object
+    assert np.max(np.abs(a - b)) <= 1e-5 * np.max(np.abs(b))
+    np.testing.assert_allclose(states["batched"][1], states["sequential"][1], rtol=1e-4,
+                               atol=1e-6 * PIXEL_A)
+
+
+def test_overlapping_batches_are_refused(sparse):
+    patterns, start, _, plan = sparse
+    with pytest.raises(ValueError, match=r"batches\[0\].*overlap"):
+        epie_iteration(plan, start, rng=np.random.default_rng(0), update_object=True,
+                       update_probe=False, position_step=None,
+                       batches=[np.arange(len(patterns))])
+    with pytest.raises(ValueError, match="exactly once"):
+        epie_iteration(plan, start, rng=np.random.default_rng(0), update_object=True,
+                       update_probe=False, position_step=None, batches=[np.array([0])])
+
+
+# -- determinism, inputs left alone -----------------------------------------------------------
+
+
+def test_same_seed_same_result_and_input_untouched(sim_none_16):
+    k = sim_none_16.probe_true.shape[0]
+    patterns = np.fft.ifftshift(np.asarray(sim_none_16.patterns).reshape(-1, k, k), axes=(-2, -1))
+    plan = EpiePlan(patterns, EngineConfig())
+    exp = sim_none_16.params.experiment()
+    state = initial_state(patterns, sim_none_16.positions_nominal_A, sim_none_16.pixel_size_A,
+                          exp, DataConfig())
+    before = [np.array(a) for a in (state.object, state.probe, state.positions_A)]
+    runs = []
+    for seed in (11, 11, 12):
+        s = state
+        rng = np.random.default_rng(seed)
+        for _ in range(2):
+            r = epie_iteration(plan, s, rng=rng, update_object=True, update_probe=True,
+                               position_step=PositionsConfig())
+            s = r.state
+        runs.append((s, r))
+    for a, b in zip(before, (state.object, state.probe, state.positions_A), strict=True):
+        np.testing.assert_array_equal(a, b)
+    (s1, r1), (s2, r2), (s3, _) = runs
+    np.testing.assert_array_equal(s1.object, s2.object)
+    np.testing.assert_array_equal(s1.probe, s2.probe)
+    np.testing.assert_array_equal(r1.shifts_A, r2.shifts_A)
+    assert r1.error == r2.error
+    assert not np.array_equal(s1.object, s3.object)  # another seed, another batch order
+    np.testing.assert_array_equal(s1.positions_A, state.positions_A)  # the engine never moves
+    with pytest.raises(ValueError, match="read-only"):
+        s1.object[0, 0] = 0
+
+
+# -- reconstructions ------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sim_defocused():
+    """16×16 scan at 0.4 Å, 50 Å defocus, 48-px detector (0.344 Å pixel), noise-free."""
+    params = SimulationParams(scan_shape=(16, 16), scan_step_A=0.4, defocus_A=50.0,
+                              detector_px=48, detector_pixel_mrad=1.8975 * 64 / 48)
+    return simulate(ErrorCase.NONE, params, np.random.default_rng(0))
+
+
+def _evaluate(plan, state) -> float:
+    """The error metric of a state (a pass without updates)."""
+    return epie_iteration(plan, state, rng=np.random.default_rng(0), update_object=False,
+                          update_probe=False, position_step=None).error
+
+
+def test_epie_reconstructs_a_simulated_object(sim_defocused):
+    sim = sim_defocused
+    k = sim.probe_true.shape[0]
+    patterns = np.fft.ifftshift(np.asarray(sim.patterns).reshape(-1, k, k), axes=(-2, -1))
+    plan = EpiePlan(patterns, EngineConfig())
+    state = initial_state(patterns, sim.positions_true_A, sim.pixel_size_A,
+                          sim.params.experiment(), DataConfig())
+    initial = _evaluate(plan, state)
+    rng = np.random.default_rng(0)
+    for iteration in range(60):
+        state = epie_iteration(plan, state, rng=rng, update_object=True,
+                               update_probe=iteration >= 1, position_step=None).state
+    assert initial / _evaluate(plan, state) >= 100
+    # the truth on the reconstruction's grid (the simulator's grid has another origin)
+    from icgd_core.simulate import transmission
+
+    pixels = np.stack(np.indices(state.object.shape), axis=-1) * state.pixel_size_A
+    truth = transmission(pixels + state.object_origin_A, sim.params.crystal)
+    mask = scan_mask(state.object.shape, state.object_origin_A, state.pixel_size_A,
+                     sim.positions_true_A)
+    assert phase_correlation(np.angle(state.object), np.angle(truth), mask) >= 0.95
+
+
+def test_epie_on_the_multislice_dataset(shared_mixture_path):
+    with h5py.File(shared_mixture_path, "r") as f:
+        cube = f["datacube"][...]
+        true = f["positions_true"][...]
+    patterns = np.fft.ifftshift(cube.reshape(-1, *cube.shape[-2:]), axes=(-2, -1))
+    experiment = ExperimentConfig(energy_eV=80e3, semiangle_mrad=30.0,
+                                  detector_pixel_mrad=1.8975, scan_step_A=0.3)
+    state = initial_state(patterns, true, 0.343848, experiment, DataConfig())
+    # 1024 overlapping positions update the probe 1024 times per pass: a full step (β = 1)
+    # makes it jitter around the multislice data's single-slice floor, so take β = 0.1.
+    plan = EpiePlan(patterns, EngineConfig(beta=0.1))
+    initial = _evaluate(plan, state)
+    rng = np.random.default_rng(0)
+    for iteration in range(MULTISLICE_ITERATIONS):
+        state = epie_iteration(plan, state, rng=rng, update_object=True,
+                               update_probe=iteration >= 1, position_step=None).state
+    assert initial / _evaluate(plan, state) >= 30
+
+
+# -- construction and bad input ---------------------------------------------------------------
+
+
+def test_initial_state_from_physics():
+    rng = np.random.default_rng(0)
+    patterns = rng.random((9, 32, 32)).astype(np.float32)
+    positions = np.stack(np.meshgrid(np.arange(3.0), np.arange(3.0), indexing="ij"), -1)
+    positions = positions.reshape(-1, 2) * 0.5
+    exp = ExperimentConfig(energy_eV=80e3, semiangle_mrad=20.0, detector_pixel_invA=0.06,
+                           scan_step_A=0.5)
+    state = initial_state(patterns, positions, 1 / (32 * 0.12), exp, DataConfig(detector_bin=2))
+    assert np.sum(np.abs(state.probe) ** 2) == pytest.approx(patterns.sum((1, 2)).mean(),
+                                                              rel=1e-5)
+    expected = make_probe(32, 80e3, 20.0, 0.12, Aberrations(), total_intensity=1.0)
+    np.testing.assert_allclose(np.abs(state.probe) / np.abs(state.probe).max(),
+                               np.abs(expected) / np.abs(expected).max(), atol=1e-5)
+    np.testing.assert_array_equal(state.object, np.ones(state.object.shape))
+    check_inside(windows(positions, state.object_origin_A, state.pixel_size_A, 32).starts,
+                 state.object.shape, 32)
+
+
+def test_double_precision_plan(sparse):
+    patterns, start, truth, _ = sparse
+    plan = EpiePlan(patterns, EngineConfig(precision=Precision.DOUBLE))
+    result = epie_iteration(plan, dataclasses.replace(start, object=truth),
+                            rng=np.random.default_rng(0), update_object=True, update_probe=True,
+                            position_step=None)
+    assert result.state.object.dtype == np.complex128
+    assert result.error < 1e-10  # the data's float32 round-off
+
+
+@pytest.mark.parametrize(
+    ("patterns", "match"),
+    [
+        (np.ones((4, 8, 6), np.float32), r"\(N, K, K\)"),
+        (np.where(np.arange(4)[:, None, None] == 2, np.nan, np.ones((4, 8, 8))),
+         r"patterns\[2\].*NaN"),
+        (np.zeros((4, 8, 8)), "every intensity is zero"),
+        (np.ones((4, 8, 8), complex), "real intensities"),
+    ],
+)
+def test_plan_rejects_bad_patterns(patterns, match):
+    with pytest.raises(ValueError, match=match):
+        EpiePlan(patterns, EngineConfig())
+
+
+def test_gpu_device_is_refused_with_the_fix():
+    with pytest.raises(ConfigError, match=r"engine\.device"):
+        EpiePlan(np.ones((2, 8, 8)), EngineConfig(device=Device.GPU))
+
+
+def test_state_must_fit_the_plan(sparse):
+    _, start, _, plan = sparse
+    with pytest.raises(ValueError, match=r"state\.probe"):
+        epie_iteration(plan, dataclasses.replace(start, probe=np.ones((16, 16), np.complex64)),
+                       rng=np.random.default_rng(0), update_object=True, update_probe=False,
+                       position_step=None)
+    with pytest.raises(ValueError, match=r"state\.positions_A"):
+        epie_iteration(plan, dataclasses.replace(start, positions_A=start.positions_A[:3]),
+                       rng=np.random.default_rng(0), update_object=True, update_probe=False,
+                       position_step=None)
+    with pytest.raises(ValueError, match=r"EngineState\.positions_A"):
+        dataclasses.replace(start, positions_A=np.full((3, 2), np.nan))
