@@ -1,0 +1,120 @@
+"""The schema is versioned: a version-1 database is upgraded on open and keeps its rows."""
+
+from __future__ import annotations
+
+import hashlib
+from importlib import resources
+
+import pytest
+
+from worker.store import JobStatus, StoreUnavailable, open_store
+
+LATEST = 2
+
+
+def _dialect(url: str) -> str:
+    return "sqlite" if url.startswith("sqlite") else "postgres"
+
+
+def _v1_sql(url: str) -> str:
+    folder = resources.files("worker.store") / "migrations" / _dialect(url)
+    return (folder / "0001_initial.sql").read_text("utf-8")
+
+
+def _indexes(url: str, raw_sql) -> set[str]:
+    if _dialect(url) == "sqlite":
+        rows = raw_sql(
+            url, "SELECT name FROM sqlite_master WHERE type = 'index' AND sql IS NOT NULL"
+        )
+    else:
+        rows = raw_sql(
+            url,
+            "SELECT indexname FROM pg_indexes WHERE schemaname = 'public'"
+            " AND indexname NOT LIKE '%_pkey' AND indexname NOT LIKE '%_key'",
+        )
+    return {r[0] for r in rows}
+
+
+def _make_version_1(url: str, raw_sql, token: str) -> None:
+    """A database exactly as version 1 of the software left it, with one row per table."""
+    raw_sql(url, _v1_sql(url), script=True)
+    raw_sql(url, "CREATE TABLE schema_version (version INTEGER NOT NULL)")
+    raw_sql(url, "INSERT INTO schema_version (version) VALUES (1)")
+    if _dialect(url) == "sqlite":
+        t = "1700000000000000"  # µs since the epoch: 2023-11-14T22:13:20Z
+        cfg, files = "'{\"seed\": 3}'", '\'[{"name": "a.npy", "size": 8}]\''
+    else:
+        t = "'2023-11-14T22:13:20Z'"
+        cfg, files = "'{\"seed\": 3}'::jsonb", '\'[{"name": "a.npy", "size": 8}]\'::jsonb'
+    empty = "'{}'" if _dialect(url) == "sqlite" else "'{}'::jsonb"
+    raw_sql(
+        url,
+        "INSERT INTO datasets (id, owner, name, files, metadata, status, created,"
+        f" updated) VALUES ('ds1', 'alice', 'scan', {files}, {empty}, 'ready', {t}, {t})",
+    )
+    raw_sql(
+        url,
+        "INSERT INTO jobs (id, owner, dataset_id, status, config, labels, progress,"
+        " attempt, max_attempts, created, updated) VALUES ('job1', 'alice', 'ds1',"
+        f" 'queued', {cfg}, {empty}, {empty}, 0, 3, {t}, {t})",
+    )
+    raw_sql(
+        url,
+        "INSERT INTO uploads (id, dataset_id, file_name, length, path, upload_offset,"
+        f" created, updated) VALUES ('up1', 'ds1', 'a.npy', 8, '/u/a', 4, {t}, {t})",
+    )
+    digest = hashlib.sha256(token.encode()).hexdigest()
+    raw_sql(url, f"INSERT INTO tokens (hash, user_name, created) VALUES ('{digest}', 'alice', {t})")
+
+
+def test_version_1_database_is_upgraded_keeping_its_rows(store_url: str, raw_sql) -> None:
+    token = "icgd_version-one-token"
+    _make_version_1(store_url, raw_sql, token)
+    assert _indexes(store_url, raw_sql) == set()
+    with open_store(store_url) as store:
+        assert store.schema_version() == LATEST
+        job = store.get_job("job1")
+        assert (job.owner, job.dataset_id, job.status, job.config) == (
+            "alice",
+            "ds1",
+            "queued",
+            {"seed": 3},
+        )
+        assert job.created.isoformat() == "2023-11-14T22:13:20+00:00"
+        assert store.get_dataset("ds1").files == [{"name": "a.npy", "size": 8}]
+        assert store.get_upload("up1").offset == 4
+        assert store.user_for_token(token) == "alice"
+        claimed = store.claim("w1", 30)  # the upgraded database works
+        assert (claimed.id, claimed.status) == ("job1", JobStatus.RUNNING)
+    versions = [r[0] for r in raw_sql(store_url, "SELECT version FROM schema_version")]
+    assert sorted(versions) == [1, 2]
+    assert "jobs_status_seq" in _indexes(store_url, raw_sql)
+
+
+def test_upgraded_and_fresh_schemas_are_identical(store_url: str, raw_sql, tmp_path) -> None:
+    _make_version_1(store_url, raw_sql, "t")
+    open_store(store_url).close()
+    upgraded = _indexes(store_url, raw_sql)
+    if _dialect(store_url) == "sqlite":
+        fresh_url = f"sqlite://{tmp_path / 'fresh.db'}"
+        open_store(fresh_url).close()
+        assert _indexes(fresh_url, raw_sql) == upgraded
+        schema = (
+            "SELECT type, name, sql FROM sqlite_master WHERE name NOT LIKE 'sqlite_%' ORDER BY name"
+        )
+        assert raw_sql(fresh_url, schema) == raw_sql(store_url, schema)
+    else:
+        assert len(upgraded) == 8  # every index of migration 2
+
+
+def test_opening_again_applies_nothing(store_url: str, raw_sql) -> None:
+    open_store(store_url).close()
+    open_store(store_url).close()
+    assert [r[0] for r in raw_sql(store_url, "SELECT version FROM schema_version")] == [1, 2]
+
+
+def test_a_newer_schema_is_refused(store_url: str, raw_sql) -> None:
+    open_store(store_url).close()
+    raw_sql(store_url, "INSERT INTO schema_version (version) VALUES (99)")
+    with pytest.raises(StoreUnavailable, match=r"schema version 99 .* upgrade icgd"):
+        open_store(store_url)

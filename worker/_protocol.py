@@ -1,0 +1,68 @@
+"""What the supervisor and a job child agree on: the child's spec and its exit codes.
+
+Kept free of the numerical core so that the supervisor (which may run inside the service
+process) never imports NumPy or the workflow.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+from dataclasses import asdict, dataclass
+
+__all__ = ["SPEC_ENV", "ChildExit", "ChildSpec"]
+
+SPEC_ENV = "ICGD_WORKER_CHILD_SPEC"
+"""Environment variable carrying the child's spec as JSON (the store URL may hold a password,
+so it is not put on the command line)."""
+
+
+class ChildExit(enum.IntEnum):
+    """Exit status of `python -m worker.child`."""
+
+    SETTLED = 0
+    """The child recorded the job's end itself (succeeded, failed or cancelled)."""
+    STOPPED = 75
+    """Stopped on request (SIGTERM) after saving a checkpoint; the job was released."""
+    LEASE_LOST = 76
+    """Another worker holds the job now; the child wrote nothing."""
+    BAD_SPEC = 78
+    """The spec in the environment was missing or malformed."""
+
+
+@dataclass(frozen=True)
+class ChildSpec:
+    """One claimed job handed to a child process.
+
+    `lease_s`: lease length renewed by each heartbeat; `heartbeat_s`: at most one progress
+    write per this many seconds; `checkpoint_every`: iterations between checkpoints on disk
+    (0: only when asked to stop).
+    """
+
+    store_url: str
+    storage_dir: str
+    job_id: str
+    worker_id: str
+    lease_s: float
+    heartbeat_s: float
+    checkpoint_every: int
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str) -> ChildSpec:
+        """Parse a spec; raises ValueError naming what is wrong."""
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"the child spec is not JSON: {exc}") from exc
+        if not isinstance(data, dict):
+            raise ValueError("the child spec must be a JSON object")
+        try:
+            spec = cls(**data)
+        except TypeError as exc:
+            raise ValueError(f"the child spec has wrong fields: {exc}") from exc
+        if not (spec.lease_s > 0 and spec.heartbeat_s > 0 and spec.checkpoint_every >= 0):
+            raise ValueError("lease_s and heartbeat_s must be > 0, checkpoint_every >= 0")
+        return spec

@@ -1,0 +1,187 @@
+"""The job's progress document (DESIGN §6 status: progress, stage, stages[...], message, eta_s).
+
+The job child updates a `ProgressTracker` once per iteration from the workflow's callback; the
+heartbeat thread reads `document()` at most about once a second and stores it with the lease
+renewal.  Pure bookkeeping: no I/O, an injectable clock, thread-safe.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+__all__ = ["ProgressTracker", "StageSpec"]
+
+_PENDING, _RUNNING, _DONE = "pending", "running", "done"
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """One stage of the run: its name (`Stage.value`), a title and its iteration count."""
+
+    name: str
+    title: str
+    iterations_total: int
+
+
+def _finite(value: float | None) -> float | None:
+    """JSON has no NaN/Inf: the calibration's error is NaN, for instance."""
+    if value is None:
+        return None
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def _iso(t: float) -> str:
+    return datetime.fromtimestamp(t, UTC).isoformat().replace("+00:00", "Z")
+
+
+class ProgressTracker:
+    """Builds the progress document of one job from the workflow's reports.
+
+    `iterations_total` counts the iterative stages (calibration has weight 0 in `progress`).
+    `previous` is the job's stored progress from an earlier attempt: the stages it finished
+    keep their times and metrics.
+    """
+
+    def __init__(
+        self,
+        stages: Sequence[StageSpec],
+        iterations_total: int,
+        *,
+        previous: Mapping[str, Any] | None = None,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self._lock = threading.Lock()
+        self._clock = clock
+        self._order = [s.name for s in stages]
+        self._total = int(iterations_total)
+        self._stages: dict[str, dict[str, Any]] = {
+            s.name: {
+                "name": s.name,
+                "title": s.title,
+                "status": _PENDING,
+                "iteration": 0,
+                "iterations_total": int(s.iterations_total),
+                "metrics": {},
+                "started": None,
+                "finished": None,
+            }
+            for s in stages
+        }
+        for old in (previous or {}).get("stages", []) or []:
+            mine = self._stages.get(old.get("name")) if isinstance(old, Mapping) else None
+            if mine is not None and old.get("iterations_total") == mine["iterations_total"]:
+                for key in ("status", "iteration", "metrics", "started", "finished"):
+                    if key in old:
+                        mine[key] = old[key]
+        self._stage: str | None = None
+        self._iteration: int | None = None
+        self._error: float | None = None
+        self._rms: float | None = None
+        self._message = "starting"
+        self._progress = float((previous or {}).get("progress") or 0.0)
+        self._eta: float | None = None
+        self._rate_origin: tuple[float, int] | None = None  # (time, iteration) of 1st report
+        self._version = 0
+
+    @property
+    def version(self) -> int:
+        """Increments on every change (the heartbeat writes only new documents)."""
+        with self._lock:
+            return self._version
+
+    def set_message(self, message: str) -> None:
+        """A free-text line for the user (e.g. 'loading dataset', 'writing results')."""
+        with self._lock:
+            self._message = message
+            self._version += 1
+
+    def report(
+        self,
+        stage: str,
+        stage_iteration: int,
+        iteration: int,
+        error: float | None,
+        position_update_rms_A: float | None,
+    ) -> None:
+        """One workflow report: `stage_iteration` iterations of `stage` are done."""
+        now = self._clock()
+        with self._lock:
+            if stage not in self._stages:
+                raise ValueError(f"unknown stage {stage!r}; expected one of {self._order}")
+            position = self._order.index(stage)
+            for name in self._order[:position]:
+                earlier = self._stages[name]
+                if earlier["status"] != _DONE:
+                    earlier["status"] = _DONE
+                    earlier["finished"] = earlier["finished"] or _iso(now)
+            for name in self._order[position + 1 :]:
+                later = self._stages[name]
+                later.update(status=_PENDING, iteration=0, finished=None)
+            current = self._stages[stage]
+            current["started"] = current["started"] or _iso(now)
+            current["iteration"] = int(stage_iteration)
+            current["metrics"] = {
+                "error": _finite(error),
+                "position_update_rms_A": _finite(position_update_rms_A),
+            }
+            done = current["iteration"] >= current["iterations_total"]
+            current["status"] = _DONE if done else _RUNNING
+            current["finished"] = _iso(now) if done else None
+            self._stage = stage
+            self._error = _finite(error)
+            self._rms = _finite(position_update_rms_A)
+            self._message = f"{current['title']}: iteration {stage_iteration} of" + (
+                f" {current['iterations_total']}"
+            )
+            if stage == "calibration":  # not one of the counted iterations
+                self._version += 1
+                return
+            self._iteration = int(iteration)
+            finished_iterations = self._iteration + 1
+            self._progress = min(1.0, finished_iterations / self._total) if self._total else 1.0
+            if self._rate_origin is None:
+                self._rate_origin = (now, finished_iterations)
+                self._eta = None
+            else:
+                t0, n0 = self._rate_origin
+                if finished_iterations > n0 and now > t0:
+                    per_iteration = (now - t0) / (finished_iterations - n0)
+                    self._eta = per_iteration * max(0, self._total - finished_iterations)
+            self._version += 1
+
+    def complete(self, message: str = "done") -> None:
+        """Every stage done, progress 1."""
+        now = self._clock()
+        with self._lock:
+            for entry in self._stages.values():
+                if entry["status"] != _DONE:
+                    entry["status"] = _DONE
+                    entry["started"] = entry["started"] or _iso(now)
+                    entry["finished"] = _iso(now)
+            self._progress, self._eta, self._message = 1.0, 0.0, message
+            self._version += 1
+
+    def document(self) -> dict[str, Any]:
+        """The progress document as stored in the job (a fresh, JSON-ready dict)."""
+        with self._lock:
+            return {
+                "progress": self._progress,
+                "stage": self._stage,
+                "stages": [
+                    dict(self._stages[n], metrics=dict(self._stages[n]["metrics"]))
+                    for n in self._order
+                ],
+                "message": self._message,
+                "eta_s": self._eta,
+                "iteration": self._iteration,
+                "iterations_total": self._total,
+                "error": self._error,
+                "position_update_rms_A": self._rms,
+            }
