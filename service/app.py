@@ -1,0 +1,97 @@
+"""The FastAPI app factory: routers, error mapping and the lifespan that opens the job store.
+
+``uvicorn --factory service.app:create_app`` serves it with settings from the environment;
+``icgd serve`` runs it beside a worker supervisor.
+"""
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator
+
+from fastapi import FastAPI
+
+from service import datasets, jobs, meta, problems, results, uploads
+from service.deps import off_loop
+from service.layout import Layout
+from service.settings import Settings, is_loopback
+from service.state import ServiceState
+from service.ui import router as ui_router
+from worker.store import DatasetStatus, open_store
+
+__all__ = ["OpenModeRefused", "check_open_mode", "create_app", "openapi_json"]
+
+_log = logging.getLogger("icgd.service")
+
+
+class OpenModeRefused(RuntimeError):
+    """The server would accept requests without a token on a non-loopback address."""
+
+
+def check_open_mode(settings: Settings, token_count: int) -> None:
+    """Refuse to serve open (no token in the store) unless bound to loopback."""
+    if token_count == 0 and not is_loopback(settings.host):
+        raise OpenModeRefused(
+            f"refusing to start: bound to {settings.host}, which is not a loopback address, and "
+            "the job store has no API token, so anyone could use this server. Create a token "
+            "first ('icgd token create --user NAME --db URL'), or bind to 127.0.0.1"
+        )
+
+
+async def _sweep_uploads(state: ServiceState) -> None:
+    while True:
+        try:
+            removed = await uploads.expire_uploads(state)
+            if removed:
+                _log.info("deleted %d expired uploads", len(removed))
+        except Exception:
+            _log.exception("the expired-upload sweep failed; trying again later")
+        await asyncio.sleep(state.settings.expiry_sweep_s)
+
+
+@contextlib.asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    settings: Settings = app.state.settings
+    layout = Layout(settings.storage_dir.resolve())
+    await off_loop(layout.create)
+    store = await off_loop(open_store, settings.store_url)
+    state = ServiceState(settings=settings, store=store, layout=layout)
+    try:
+        check_open_mode(settings, await off_loop(store.count_tokens))
+        app.state.service = state
+        interrupted = await off_loop(store.list_datasets, status=DatasetStatus.PROBING, limit=1000)
+        for dataset in interrupted:  # verification cut short by a restart: do it again
+            state.spawn(state.verify(dataset.id))
+        state.spawn(_sweep_uploads(state))
+        yield
+    finally:
+        for task in list(state.tasks):
+            task.cancel()
+        await asyncio.gather(*state.tasks, return_exceptions=True)
+        await off_loop(store.close)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """A new app; ``settings`` default to the environment (``ICGD_*``). Nothing is opened
+    until the lifespan starts (so the OpenAPI document can be built without storage)."""
+    app = FastAPI(
+        title="icgd",
+        summary="Scan-position correction for electron ptychography (iCGD), as a service",
+        version=meta.software_version(),
+        lifespan=_lifespan,
+        generate_unique_id_function=lambda route: route.name,
+    )
+    app.state.settings = settings or Settings()
+    problems.install(app)
+    for module in (meta, datasets, uploads, jobs, results):
+        app.include_router(module.router)
+    app.include_router(ui_router)
+    return app
+
+
+def openapi_json() -> str:
+    """The OpenAPI document of the app as committed in ``openapi/openapi.json``."""
+    import json
+
+    document = create_app(Settings(storage_dir="icgd-data")).openapi()
+    return json.dumps(document, indent=2, ensure_ascii=False) + "\n"

@@ -1,0 +1,354 @@
+"""Datasets: declare files and get one tus upload URL each, or register a server-side file.
+
+``metadata["data"]``, when present, is a ``DataConfig`` (where the patterns are inside the
+file, the scan shape of a frame stack, ...) used by the format probe and, unless a job's
+config names its own ``data`` section, by the jobs on this dataset.
+"""
+
+import secrets
+import shutil
+from datetime import datetime
+from pathlib import Path
+from typing import Annotated, Any, Self
+
+from fastapi import APIRouter, Query, Request, Response
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from icgd_core.config import DataConfig
+from service.deps import CurrentUser, off_loop
+from service.layout import check_file_name
+from service.problems import PROBLEM_RESPONSES, FieldError, Problem, validation_problem
+from service.state import ServiceState, StateDep
+from service.uploads import create_file_upload, upload_url
+from worker.store import Dataset, DatasetStatus, Upload
+
+__all__ = [
+    "DatasetCreate",
+    "DatasetDocument",
+    "DatasetFileDocument",
+    "DatasetList",
+    "FileDeclaration",
+    "SourceSpec",
+    "dataset_document",
+    "router",
+]
+
+router = APIRouter(prefix="/v1/datasets", tags=["datasets"], responses=PROBLEM_RESPONSES)
+
+_MAX_FILES = 64
+
+
+class FileDeclaration(BaseModel):
+    """One file the client is about to upload."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=255)
+    """Bare file name (no folders): letters, digits and ``._+=@-``."""
+    size: int = Field(ge=0)
+    """Exact size in bytes."""
+    sha256: str = Field(pattern=r"^[0-9a-fA-F]{64}$")
+    """Hex sha256 of the whole file; verified once the last byte arrives."""
+
+    @field_validator("name")
+    @classmethod
+    def _safe_name(cls, name: str) -> str:
+        problem = check_file_name(name)
+        if problem is not None:
+            raise ValueError(problem)
+        return name
+
+    @field_validator("sha256")
+    @classmethod
+    def _lower(cls, digest: str) -> str:
+        return digest.lower()
+
+
+class SourceSpec(BaseModel):
+    """A file (or zarr folder) the server can read, under one of its allowed source roots."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    path: str = Field(min_length=1, max_length=4096)
+    """Absolute path on the server."""
+
+
+class DatasetCreate(BaseModel):
+    """``files`` to upload, or one server-side ``source``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=200)
+    """Human-readable name."""
+    files: list[FileDeclaration] = Field(default_factory=list, max_length=_MAX_FILES)
+    """The files to upload; the first one holds the patterns."""
+    metadata: dict[str, Any] = Field(default_factory=dict)
+    """Free-form metadata; ``metadata.data`` (a DataConfig) tells the probe how to read it."""
+    source: SourceSpec | None = None
+    """Register a server-side file instead of uploading (no copy is made)."""
+
+    @model_validator(mode="after")
+    def _files_or_source(self) -> Self:
+        if self.source is None and not self.files:
+            raise ValueError("give the files to upload, or a server-side source")
+        if self.source is not None and self.files:
+            raise ValueError("give either files or source, not both")
+        names = [f.name for f in self.files]
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise ValueError(f"file names must be unique; {twice[0]!r} appears twice")
+        return self
+
+
+class DatasetFileDocument(BaseModel):
+    """One file of a dataset and the state of its upload."""
+
+    name: str
+    size: int
+    sha256: str | None
+    upload_url: str | None
+    """tus URL to PATCH the bytes to (none for a registered server-side file)."""
+    offset: int
+    """Bytes the server holds durably."""
+    complete: bool
+
+
+class DatasetDocument(BaseModel):
+    """A dataset as the API shows it."""
+
+    id: str
+    name: str
+    owner: str
+    status: DatasetStatus
+    """``uploading`` → ``probing`` (sha256 check, format probe) → ``ready`` | ``invalid``."""
+    reason: str | None
+    """Why the dataset is ``invalid``, and what to do."""
+    info: dict[str, Any] | None
+    """The format probe's findings (format, shape, dtype, scan and detector shape)."""
+    files: list[DatasetFileDocument]
+    metadata: dict[str, Any]
+    created: datetime
+    updated: datetime
+    links: dict[str, str]
+
+
+class DatasetList(BaseModel):
+    """One page of datasets, newest first."""
+
+    items: list[DatasetDocument]
+    limit: int
+    offset: int
+    links: dict[str, str]
+
+
+def dataset_document(request: Request, dataset: Dataset, uploads: list[Upload]) -> DatasetDocument:
+    """The API view of a dataset and its uploads."""
+    by_name = {u.file_name: u for u in uploads}
+    files = []
+    for entry in dataset.files:
+        upload = by_name.get(entry["name"])
+        registered = upload is None and dataset.status is not DatasetStatus.UPLOADING
+        done = registered or (upload is not None and upload.completed is not None)
+        files.append(
+            DatasetFileDocument(
+                name=entry["name"],
+                size=int(entry["size"]),
+                sha256=entry.get("sha256"),
+                upload_url=None if upload is None else upload_url(request, upload.id),
+                offset=int(entry["size"]) if done else (0 if upload is None else upload.offset),
+                complete=done,
+            )
+        )
+    return DatasetDocument(
+        id=dataset.id,
+        name=dataset.name,
+        owner=dataset.owner,
+        status=dataset.status,
+        reason=dataset.reason,
+        info=dataset.info,
+        files=files,
+        metadata=dataset.metadata,
+        created=dataset.created,
+        updated=dataset.updated,
+        links={"self": str(request.url_for("get_dataset", dataset_id=dataset.id))},
+    )
+
+
+def _check_data_hints(metadata: dict[str, Any]) -> None:
+    if "data" not in metadata:
+        return
+    try:
+        DataConfig.model_validate(metadata["data"])
+    except ValidationError as exc:
+        errors = [
+            FieldError(loc=list(e["loc"]), msg=e["msg"], type=e["type"]) for e in exc.errors()
+        ]
+        raise validation_problem(errors, prefix=("body", "metadata", "data")) from None
+
+
+def _resolve_source(state: ServiceState, raw: str) -> tuple[Path, int]:
+    """The resolved path and size of a server-side source, or a problem naming the field."""
+    roots = state.settings.allowed_source_roots
+    if not roots:
+        raise Problem(
+            403,
+            "source.path: this server does not register server-side files; its administrator "
+            "can allow folders with ICGD_ALLOWED_SOURCE_ROOTS, or upload the file instead",
+            slug="forbidden-source",
+        )
+    path = Path(raw)
+    if not path.is_absolute():
+        raise validation_problem(
+            [
+                FieldError(
+                    loc=["source", "path"],
+                    msg=f"{raw!r} must be an absolute path",
+                    type="value_error",
+                )
+            ],
+            prefix=("body",),
+        )
+    resolved = path.resolve()
+    if not any(resolved == root or root in resolved.parents for root in roots):
+        raise Problem(
+            403,
+            f"source.path: {raw!r} is not inside an allowed source root "
+            f"({', '.join(str(r) for r in roots)}); move the file there or upload it",
+            slug="forbidden-source",
+        )
+    if not resolved.exists():
+        raise validation_problem(
+            [
+                FieldError(
+                    loc=["source", "path"],
+                    msg=f"{raw!r} does not exist on the server",
+                    type="value_error",
+                )
+            ],
+            prefix=("body",),
+        )
+    if resolved.is_dir():
+        size = sum(p.stat().st_size for p in resolved.rglob("*") if p.is_file())
+    else:
+        size = resolved.stat().st_size
+    return resolved, size
+
+
+@router.post(
+    "",
+    status_code=201,
+    response_model=DatasetDocument,
+    summary="Create a dataset (one tus upload URL per file) or register a server-side file",
+    responses={
+        403: {"description": "source outside the allowed roots"},
+        413: {"description": "a file is larger than the server accepts"},
+        507: {"description": "not enough free disk space"},
+    },
+)
+async def create_dataset(
+    body: DatasetCreate, request: Request, response: Response, state: StateDep, user: CurrentUser
+) -> DatasetDocument:
+    """Declare the files (name, size, sha256) and PATCH each to its ``upload_url`` with tus;
+    the dataset becomes ``ready`` (or ``invalid`` with the reason) after the last byte."""
+    _check_data_hints(body.metadata)
+    if body.source is not None:
+        path, size = await off_loop(_resolve_source, state, body.source.path)
+        files = [{"name": path.name, "size": size, "sha256": None, "path": str(path)}]
+        dataset = await off_loop(state.store.create_dataset, user, body.name, files, body.metadata)
+        dataset = await off_loop(state.store.update_dataset, dataset.id, DatasetStatus.PROBING)
+        state.spawn(state.verify(dataset.id))
+        uploads: list[Upload] = []
+    else:
+        limit = state.settings.max_upload_bytes
+        for i, f in enumerate(body.files):
+            if f.size > limit:
+                raise Problem(
+                    413,
+                    f"files.{i}.size: {f.name!r} has {f.size} bytes; this server accepts at most "
+                    f"{limit} bytes per file",
+                    slug="too-large",
+                )
+        need = sum(f.size for f in body.files)
+        free = (await off_loop(shutil.disk_usage, state.layout.root)).free
+        if need > free:
+            raise Problem(
+                507,
+                f"the server has {free} bytes free, the files need {need}; try again later",
+                slug="insufficient-storage",
+            )
+        folder = state.layout.datasets / secrets.token_hex(16)
+        files = [
+            {"name": f.name, "size": f.size, "sha256": f.sha256, "path": str(folder / f.name)}
+            for f in body.files
+        ]
+        dataset = await off_loop(state.store.create_dataset, user, body.name, files, body.metadata)
+        uploads = [await create_file_upload(state, dataset, entry) for entry in files]
+        await state.maybe_finalize(dataset.id)
+        dataset = await off_loop(state.store.get_dataset, dataset.id) or dataset
+    response.headers["Location"] = str(request.url_for("get_dataset", dataset_id=dataset.id))
+    return dataset_document(request, dataset, uploads)
+
+
+@router.get("", response_model=DatasetList, summary="List your datasets")
+async def list_datasets(
+    request: Request,
+    state: StateDep,
+    user: CurrentUser,
+    status: DatasetStatus | None = None,
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> DatasetList:
+    """Newest first; ``Link: rel="next"`` while there may be more."""
+    rows = await off_loop(
+        state.store.list_datasets, owner=user, status=status, limit=limit, offset=offset
+    )
+    items = []
+    for ds in rows:
+        items.append(dataset_document(request, ds, await off_loop(state.store.list_uploads, ds.id)))
+    links = {}
+    if len(rows) == limit:
+        links["next"] = str(request.url.include_query_params(offset=offset + limit))
+    return DatasetList(items=items, limit=limit, offset=offset, links=links)
+
+
+async def _owned(state: ServiceState, dataset_id: str, user: str) -> Dataset:
+    dataset = await off_loop(state.store.get_dataset, dataset_id, owner=user)
+    if dataset is None:
+        raise Problem(404, f"there is no dataset {dataset_id!r}", slug="not-found")
+    return dataset
+
+
+@router.get("/{dataset_id}", response_model=DatasetDocument, summary="A dataset and its uploads")
+async def get_dataset(
+    dataset_id: str, request: Request, state: StateDep, user: CurrentUser
+) -> DatasetDocument:
+    """Poll this after the last PATCH: ``probing`` → ``ready`` or ``invalid`` (see ``reason``)."""
+    dataset = await _owned(state, dataset_id, user)
+    uploads = await off_loop(state.store.list_uploads, dataset.id)
+    return dataset_document(request, dataset, uploads)
+
+
+@router.delete("/{dataset_id}", status_code=204, summary="Delete a dataset and its files")
+async def delete_dataset(dataset_id: str, state: StateDep, user: CurrentUser) -> Response:
+    """Refused (409) while a queued or running job uses it. A registered server-side file is
+    never deleted, only forgotten."""
+    dataset = await _owned(state, dataset_id, user)
+    uploads = await off_loop(state.store.list_uploads, dataset.id)
+    await off_loop(state.store.delete_dataset, dataset.id)
+    for upload in uploads:
+        state.forget_upload(upload.id)
+    await off_loop(_remove_files, state, dataset, uploads)
+    return Response(status_code=204)
+
+
+def _remove_files(state: ServiceState, dataset: Dataset, uploads: list[Upload]) -> None:
+    datasets_root = state.layout.datasets.resolve()
+    uploads_root = state.layout.uploads.resolve()
+    for upload in uploads:
+        part = Path(upload.path).resolve()
+        if uploads_root in part.parents:
+            part.unlink(missing_ok=True)
+    for entry in dataset.files:
+        folder = Path(entry["path"]).resolve().parent
+        if datasets_root in folder.parents:  # never touch a registered server-side file
+            shutil.rmtree(folder, ignore_errors=True)

@@ -1,0 +1,400 @@
+"""Jobs: submit a reconstruction, follow it (status document with ETag, Server-Sent Events),
+cancel and delete it. The service only enqueues; worker processes run the jobs."""
+
+import asyncio
+import hashlib
+import json
+import shutil
+import time
+from collections.abc import AsyncIterator
+from datetime import datetime
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Query, Request, Response
+from fastapi.responses import StreamingResponse
+from pydantic import BaseModel, ConfigDict, Field
+
+from icgd_core.config import ConfigError, DataConfig, ReconstructionConfig, check_geometry
+from service.deps import CurrentUser, off_loop
+from service.ingest import data_config_of
+from service.problems import PROBLEM_RESPONSES, FieldError, Problem, validation_problem
+from service.state import ServiceState, StateDep
+from worker.store import Dataset, DatasetStatus, ErrorKind, Job, JobStatus
+
+__all__ = [
+    "JobCreate",
+    "JobDocument",
+    "JobErrorDocument",
+    "JobList",
+    "StageDocument",
+    "job_document",
+    "router",
+]
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=PROBLEM_RESPONSES)
+
+_Label = str | int | float | bool
+
+
+class JobCreate(BaseModel):
+    """A reconstruction of one ready dataset."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    dataset_id: str = Field(min_length=1, max_length=64)
+    """A ``ready`` dataset of yours."""
+    config: ReconstructionConfig
+    """The reconstruction config (``GET /v1/config-schema``); a missing ``data`` section is
+    taken from the dataset's ``metadata.data``."""
+    labels: dict[Annotated[str, Field(max_length=64)], _Label] = Field(
+        default_factory=dict, max_length=32
+    )
+    """Free-form labels for your own bookkeeping."""
+
+
+class StageDocument(BaseModel):
+    """Progress of one stage of the workflow."""
+
+    model_config = ConfigDict(extra="allow")
+
+    name: str
+    """``calibration``, ``stage1`` … ``stage4``."""
+    title: str | None = None
+    status: str = "pending"
+    """``pending``, ``running`` or ``done``."""
+    iteration: int = 0
+    iterations_total: int = 0
+    metrics: dict[str, Any] = Field(default_factory=dict)
+    started: str | None = None
+    finished: str | None = None
+
+
+class JobErrorDocument(BaseModel):
+    """Why a job failed."""
+
+    kind: ErrorKind
+    """``user_error`` (fix the input), ``system_error`` or ``worker_lost``."""
+    detail: str
+
+
+class JobDocument(BaseModel):
+    """The status document of a job (its ``ETag`` changes whenever any field does)."""
+
+    id: str
+    status: JobStatus
+    progress: float
+    """Fraction of the iterations done, 0–1."""
+    stage: str | None
+    stages: list[StageDocument]
+    message: str | None
+    eta_s: float | None
+    error: JobErrorDocument | None
+    attempt: int
+    max_attempts: int
+    cancel_requested: bool
+    created: datetime
+    started: datetime | None
+    updated: datetime
+    finished: datetime | None
+    dataset_id: str
+    config: dict[str, Any]
+    labels: dict[str, Any]
+    owner: str
+    links: dict[str, str]
+
+
+class JobList(BaseModel):
+    """One page of jobs, newest first."""
+
+    items: list[JobDocument]
+    total: int
+    limit: int
+    offset: int
+    links: dict[str, str]
+
+
+def job_document(request: Request, job: Job) -> JobDocument:
+    """The API view of a job."""
+    progress = job.progress or {}
+
+    def url(name: str) -> str:
+        return str(request.url_for(name, job_id=job.id))
+
+    links = {
+        "self": url("get_job"),
+        "events": url("job_events"),
+        "cancel": url("cancel_job"),
+        "dataset": str(request.url_for("get_dataset", dataset_id=job.dataset_id)),
+    }
+    if job.result_path:
+        links["results"] = url("results_manifest")
+        links["zarr"] = url("results_manifest") + "/zarr"
+        links["zip"] = url("results_zip")
+    return JobDocument(
+        id=job.id,
+        status=job.status,
+        progress=float(progress.get("progress") or 0.0),
+        stage=progress.get("stage"),
+        stages=[StageDocument.model_validate(s) for s in progress.get("stages") or []],
+        message=progress.get("message"),
+        eta_s=progress.get("eta_s"),
+        error=None
+        if job.error is None
+        else JobErrorDocument(kind=job.error.kind, detail=job.error.detail),
+        attempt=job.attempt,
+        max_attempts=job.max_attempts,
+        cancel_requested=job.cancel_requested,
+        created=job.created,
+        started=job.started,
+        updated=job.updated,
+        finished=job.finished,
+        dataset_id=job.dataset_id,
+        config=job.config,
+        labels=job.labels,
+        owner=job.owner,
+        links=links,
+    )
+
+
+def _etag(body: bytes) -> str:
+    return '"' + hashlib.sha256(body).hexdigest()[:32] + '"'
+
+
+def _json_response(doc: BaseModel, status: int = 200, headers: dict[str, str] | None = None):
+    body = doc.model_dump_json().encode()
+    return Response(
+        body,
+        status_code=status,
+        media_type="application/json",
+        headers={"ETag": _etag(body), "Cache-Control": "no-cache", **(headers or {})},
+    )
+
+
+def _config_problem(exc: ConfigError) -> Problem:
+    message = str(exc)
+    head, sep, _ = message.partition(":")
+    loc: list[str | int] = ["body", "config"]
+    if sep and head and " " not in head:
+        loc.extend(head.split("."))
+    return validation_problem([FieldError(loc=loc, msg=message, type="config_error")])
+
+
+def _pattern_shape(dataset: Dataset, data: DataConfig) -> tuple[int, int]:
+    """The pattern shape (after crop and binning) of ``dataset`` read as ``data`` says,
+    probing the file again when ``data`` differs from what the dataset was probed with; a
+    problem naming ``config.data`` when the file cannot be read that way."""
+    from icgd_core.io import DatasetError, probe_file
+
+    info = dataset.info or {}
+    if info.get("data") != data.model_dump(mode="json"):
+        try:
+            info = probe_file(dataset.files[0]["path"], data).as_dict()
+        except DatasetError as exc:
+            message = str(exc).replace(dataset.files[0]["path"], dataset.files[0]["name"])
+            raise validation_problem(
+                [FieldError(loc=["body", "config", "data"], msg=message, type="dataset_error")]
+            ) from None
+    if info.get("scan_shape") is None:
+        raise validation_problem(
+            [
+                FieldError(
+                    loc=["body", "config", "data", "scan_shape"],
+                    msg=f"{dataset.files[0]['name']} is a stack of {info.get('n_frames')} frames "
+                    "without a scan shape: set data.scan_shape to (Ny, Nx) of the acquisition",
+                    type="missing",
+                )
+            ]
+        )
+    return tuple(info["pattern_shape"])
+
+
+@router.post(
+    "",
+    status_code=201,
+    response_model=JobDocument,
+    summary="Submit a reconstruction job",
+    responses={409: {"description": "the dataset is not ready"}},
+)
+async def create_job(
+    body: JobCreate, request: Request, state: StateDep, user: CurrentUser
+) -> Response:
+    """Validate the config against the dataset (422 naming the field before any job exists)
+    and queue the job; ``Location`` is its status URL."""
+    dataset = await off_loop(state.store.get_dataset, body.dataset_id, owner=user)
+    if dataset is None:
+        raise Problem(404, f"there is no dataset {body.dataset_id!r}", slug="not-found")
+    if dataset.status is not DatasetStatus.READY:
+        why = f" ({dataset.reason})" if dataset.reason else ""
+        raise Problem(
+            409,
+            f"dataset {dataset.id} is {dataset.status}{why}; jobs need a ready dataset"
+            + (
+                ", wait until its upload is verified"
+                if dataset.status in (DatasetStatus.UPLOADING, DatasetStatus.PROBING)
+                else ""
+            ),
+            slug="dataset-not-ready",
+        )
+    config = body.config
+    if "data" not in config.model_fields_set and "data" in dataset.metadata:
+        config = config.model_copy(update={"data": data_config_of(dataset.metadata)})
+    shape = await off_loop(_pattern_shape, dataset, config.data)
+    try:
+        check_geometry(config, shape)
+    except ConfigError as exc:
+        raise _config_problem(exc) from None
+    job = await off_loop(
+        state.store.create_job, user, dataset.id, config.model_dump(mode="json"), body.labels
+    )
+    doc = job_document(request, job)
+    return _json_response(doc, 201, {"Location": doc.links["self"]})
+
+
+@router.get("", response_model=JobList, summary="List your jobs")
+async def list_jobs(
+    request: Request,
+    state: StateDep,
+    user: CurrentUser,
+    status: JobStatus | None = None,
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> Response:
+    """Newest first, ``limit`` per page; ``links.next`` and ``Link: rel="next"`` point at the
+    next page while there is one."""
+    jobs = await off_loop(
+        state.store.list_jobs, owner=user, status=status, limit=limit, offset=offset
+    )
+    total = await off_loop(state.store.count_jobs, owner=user, status=status)
+    links: dict[str, str] = {}
+    if offset + len(jobs) < total:
+        links["next"] = str(request.url.include_query_params(offset=offset + limit, limit=limit))
+    if offset > 0:
+        links["prev"] = str(
+            request.url.include_query_params(offset=max(0, offset - limit), limit=limit)
+        )
+    page = JobList(
+        items=[job_document(request, j) for j in jobs],
+        total=total,
+        limit=limit,
+        offset=offset,
+        links=links,
+    )
+    header = ", ".join(f'<{url}>; rel="{rel}"' for rel, url in links.items())
+    return _json_response(page, headers={"Link": header} if header else None)
+
+
+async def owned_job(state: ServiceState, job_id: str, user: str) -> Job:
+    """The job, if it is ``user``'s; 404 otherwise (others' jobs do not exist for you)."""
+    job = await off_loop(state.store.get_job, job_id, owner=user)
+    if job is None:
+        raise Problem(404, f"there is no job {job_id!r}", slug="not-found")
+    return job
+
+
+@router.get(
+    "/{job_id}",
+    response_model=JobDocument,
+    summary="Status of a job",
+    responses={304: {"description": "unchanged since the ETag in If-None-Match"}},
+)
+async def get_job(job_id: str, request: Request, state: StateDep, user: CurrentUser) -> Response:
+    """The status document, with an ``ETag``; send it back in ``If-None-Match`` to get a
+    bodiless 304 while nothing changed."""
+    doc = job_document(request, await owned_job(state, job_id, user))
+    response = _json_response(doc)
+    tags = request.headers.get("if-none-match")
+    if tags and (
+        tags.strip() == "*"
+        or response.headers["ETag"] in [t.strip().removeprefix("W/") for t in tags.split(",")]
+    ):
+        return Response(status_code=304, headers={"ETag": response.headers["ETag"]})
+    return response
+
+
+@router.post(
+    "/{job_id}/cancel",
+    status_code=202,
+    response_model=JobDocument,
+    summary="Cancel a job",
+    responses={409: {"description": "the job already finished"}},
+)
+async def cancel_job(job_id: str, request: Request, state: StateDep, user: CurrentUser) -> Response:
+    """A queued job is cancelled at once; a running one stops at its next iteration and keeps
+    its partial results (watch its status turn ``cancelled``)."""
+    await owned_job(state, job_id, user)
+    job = await off_loop(state.store.request_cancel, job_id)
+    return _json_response(job_document(request, job), 202)
+
+
+@router.delete(
+    "/{job_id}",
+    status_code=204,
+    summary="Delete a job and its results",
+    responses={409: {"description": "the job is running; cancel it first"}},
+)
+async def delete_job(job_id: str, state: StateDep, user: CurrentUser) -> Response:
+    """Removes the job record and its files (results, previews, checkpoints)."""
+    job = await owned_job(state, job_id, user)
+    await off_loop(state.store.delete_job, job.id)
+    folder = state.layout.job_dir(job.id)
+    await off_loop(shutil.rmtree, folder, ignore_errors=True)
+    if job.result_path:
+        result = Path(job.result_path).resolve()
+        if state.layout.jobs.resolve() in result.parents:
+            await off_loop(shutil.rmtree, result, ignore_errors=True)
+    return Response(status_code=204)
+
+
+def _sse(event: str, data: Any, event_id: int | None = None) -> bytes:
+    head = f"id: {event_id}\n" if event_id is not None else ""
+    return f"{head}event: {event}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n".encode()
+
+
+@router.get(
+    "/{job_id}/events",
+    summary="Progress as Server-Sent Events",
+    response_class=StreamingResponse,
+    responses={
+        200: {
+            "content": {"text/event-stream": {}},
+            "description": "`progress` events (the status document), then `end`",
+        }
+    },
+)
+async def job_events(
+    job_id: str, request: Request, state: StateDep, user: CurrentUser
+) -> StreamingResponse:
+    """One ``progress`` event (data: the status document) whenever the job's status or
+    progress changes, then one ``end`` event once it is terminal."""
+    await owned_job(state, job_id, user)
+    settings = state.settings
+
+    async def stream() -> AsyncIterator[bytes]:
+        last: str | None = None
+        sent_at = time.monotonic()
+        n = 0
+        while True:
+            job = await off_loop(state.store.get_job, job_id, owner=user)
+            if job is None:
+                yield _sse("end", {"id": job_id, "status": "deleted"})
+                return
+            doc = job_document(request, job)
+            key = doc.model_dump_json(exclude={"updated"})
+            if key != last:
+                n += 1
+                yield _sse("progress", doc.model_dump(mode="json"), n)
+                last, sent_at = key, time.monotonic()
+            if job.status.terminal:
+                yield _sse("end", {"id": job.id, "status": job.status.value})
+                return
+            if time.monotonic() - sent_at >= settings.events_keepalive_s:
+                yield b": keep-alive\n\n"
+                sent_at = time.monotonic()
+            await asyncio.sleep(settings.events_poll_s)
+
+    return StreamingResponse(
+        stream(),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
+    )

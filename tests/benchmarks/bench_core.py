@@ -1,0 +1,133 @@
+"""Benchmark of the ePIE + GD engine against the batched-FFT floor of the same work.
+
+Run: ``python tests/benchmarks/bench_core.py [--repeats R]``. For each case (a 32×32 scan with
+64² windows, a 64×64 scan with 128² windows, both at the 0.3 Å step and 1.8975 mrad detector
+pixel of the bundled MoS2 data) it prints the seconds per iteration (ePIE object + probe update
++ GD position update), the floor (two FFTs per position with the same library, thread count and
+batch shapes, timed in the same run), their ratio and the peak RSS. The last line is
+``ratio_to_fft_floor=<worst ratio>``.
+"""
+
+import argparse
+import resource
+import statistics
+import time
+
+import numpy as np
+import scipy.fft
+
+from icgd_core.config import EngineConfig, PositionsConfig
+from icgd_core.engine import (
+    HALO_PX,
+    EngineState,
+    EpiePlan,
+    epie_iteration,
+    initial_object,
+    make_batches,
+    object_grid,
+    windows,
+)
+from icgd_core.physics import (
+    Aberrations,
+    detector_pixel_invA,
+    make_probe,
+    real_space_pixel_A,
+    shift_ramps,
+)
+from icgd_core.simulate import CrystalParams, transmission
+
+ENERGY_EV = 80e3
+SEMIANGLE_MRAD = 30.0
+DETECTOR_PIXEL_MRAD = 1.8975
+STEP_A = 0.3
+CASES = (("32x32 scan, 64^2 windows", 32, 64), ("64x64 scan, 128^2 windows", 64, 128))
+
+
+def _dataset(scan: int, k: int, rng: np.random.Generator):
+    """Noise-free patterns of a MoS2-like phase object at jittered raster positions."""
+    pixel_A = real_space_pixel_A(k, detector_pixel_invA(ENERGY_EV, pixel_mrad=DETECTOR_PIXEL_MRAD))
+    iy, ix = np.meshgrid(np.arange(scan), np.arange(scan), indexing="ij")
+    positions = np.stack([iy.ravel(), ix.ravel()], axis=1) * STEP_A
+    positions += rng.normal(0.0, 0.05, positions.shape)
+    grid = object_grid(positions, pixel_A, k, margin_px=4)
+    pix = np.stack(np.indices(grid.shape), axis=-1) * pixel_A + grid.origin_A
+    obj = transmission(pix, CrystalParams()).astype(np.complex64)
+    pixel_invA = detector_pixel_invA(ENERGY_EV, pixel_mrad=DETECTOR_PIXEL_MRAD)
+    probe = make_probe(k, ENERGY_EV, SEMIANGLE_MRAD, pixel_invA, Aberrations())
+    win = windows(positions, grid.origin_A, pixel_A, k)
+    patterns = np.empty((positions.shape[0], k, k), np.float32)
+    probe_hat = np.fft.fft2(probe)
+    for start in range(0, positions.shape[0], 256):
+        sl = slice(start, start + 256)
+        shifted = np.fft.ifft2(probe_hat * shift_ramps(win.fractions[sl], k))
+        patches = np.stack(
+            [obj[y : y + k, x : x + k] for y, x in win.starts[sl]]
+        )
+        patterns[sl] = np.abs(np.fft.fft2(shifted * patches, norm="ortho")) ** 2
+    state = EngineState(
+        object=initial_object(grid.shape), probe=probe, positions_A=positions,
+        object_origin_A=grid.origin_A, pixel_size_A=pixel_A,
+    )
+    return patterns, state
+
+
+def _time_iteration(plan, state, seed: int) -> tuple[float, float]:
+    """(wall, CPU) seconds of one pass with object, probe and GD position updates."""
+    rng = np.random.default_rng(seed)
+    wall, cpu = time.perf_counter(), time.process_time()
+    epie_iteration(plan, state, rng=rng, update_object=True, update_probe=True,
+                   position_step=PositionsConfig())
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def _time_floor(plan, state, seed: int) -> tuple[float, float]:
+    """(wall, CPU) seconds of two in-place orthonormal FFTs per position, batched as the
+    engine batches them."""
+    k = plan.window_px
+    starts = windows(state.positions_A, state.object_origin_A, state.pixel_size_A, k).starts
+    batches = make_batches(starts, k + HALO_PX, np.random.default_rng(seed),
+                           max_batch=plan.max_batch)
+    buffer = (np.ones((max(b.size for b in batches), k, k)) * (1 + 1j)).astype(plan.complex_dtype)
+    wall, cpu = time.perf_counter(), time.process_time()
+    for b in batches:
+        view = buffer[: b.size]
+        workers = plan.fft_workers(b.size)
+        scipy.fft.fft2(view, norm="ortho", overwrite_x=True, workers=workers)
+        scipy.fft.ifft2(view, norm="ortho", overwrite_x=True, workers=workers)
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3, help="timed iterations per case")
+    args = parser.parse_args()
+    worst = 0.0
+    for name, scan, k in CASES:
+        patterns, state = _dataset(scan, k, np.random.default_rng(0))
+        n = patterns.shape[0]
+        plan = EpiePlan(patterns, EngineConfig())
+        del patterns
+        _time_iteration(plan, state, 0)  # warm-up: buffers, FFT plans
+        _time_floor(plan, state, 0)
+        iteration, floor = [], []
+        for r in range(args.repeats):  # interleaved, so both see the same machine load
+            iteration.append(_time_iteration(plan, state, r))
+            floor.append(_time_floor(plan, state, r))
+        t_it, cpu_it = (statistics.median(t) for t in zip(*iteration, strict=True))
+        t_floor, cpu_floor = (statistics.median(t) for t in zip(*floor, strict=True))
+        ratio = t_it / t_floor
+        worst = max(worst, ratio)
+        print(
+            f"{name}: {n} positions, {t_it:.3f} s/iteration ({t_it / n * 1e6:.1f} µs/position), "
+            f"FFT floor {t_floor:.3f} s ({t_floor / n * 1e6:.1f} µs/position), ratio {ratio:.2f}; "
+            f"CPU time {cpu_it:.3f} s vs {cpu_floor:.3f} s, ratio {cpu_it / cpu_floor:.2f}; "
+            f"the engine runs 4 FFTs per position, so {ratio / 2:.2f} × its own FFT time; "
+            f"FFT workers {plan.workers}"
+        )
+    peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"peak RSS {peak_mib:.0f} MiB (the 4096 × 128² float32 patterns alone are 256 MiB)")
+    print(f"ratio_to_fft_floor={worst:.2f}")
+
+
+if __name__ == "__main__":
+    main()

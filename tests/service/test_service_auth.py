@@ -1,0 +1,142 @@
+"""Authentication and ownership against a real server: bearer tokens, 404 for what belongs
+to another user, and the open mode only on loopback."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+from _service_testkit import TUS, declare, live_server, patch, ready_dataset, run_as_worker, submit
+
+from service.app import OpenModeRefused, create_app
+from service.settings import Settings, is_loopback
+
+
+def test_requests_without_or_with_a_bad_token_are_401(authed):
+    for headers in ({}, {"Authorization": "Bearer icgd_nope"}, {"Authorization": "Basic x"}):
+        with authed.client() as c:
+            r = c.get("/v1/jobs", headers=headers)
+        assert r.status_code == 401, headers
+        assert r.headers["WWW-Authenticate"].startswith("Bearer")
+        assert r.headers["content-type"] == "application/problem+json"
+        assert "icgd token create" in r.json()["detail"]
+
+
+def test_another_users_things_do_not_exist(authed, tokens, tmp_path):
+    with authed.client(tokens["alice"]) as alice:
+        dataset = ready_dataset(alice, tmp_path)
+        pending = declare(alice, {"b.bin": b"0123456789"})
+        job = submit(alice, dataset["id"])
+        run_as_worker(authed.store, job["id"], authed.storage)
+        job = alice.get(job["links"]["self"]).json()
+    links = job["links"]
+    upload_url = pending["files"][0]["upload_url"]
+    with authed.client(tokens["bob"]) as bob:
+        for method, url in [
+            ("GET", f"/v1/datasets/{dataset['id']}"),
+            ("DELETE", f"/v1/datasets/{dataset['id']}"),
+            ("GET", links["self"]),
+            ("DELETE", links["self"]),
+            ("POST", links["cancel"]),
+            ("GET", links["events"]),
+            ("GET", links["results"]),
+            ("GET", links["zarr"] + "/zarr.json"),
+            ("HEAD", links["zarr"] + "/zarr.json"),
+            ("GET", links["zip"]),
+            ("GET", links["self"] + "/previews/phase.png"),
+        ]:
+            r = bob.request(method, url)
+            assert r.status_code == 404, (method, url)
+        assert bob.head(upload_url, headers=TUS).status_code == 404
+        assert patch(bob, upload_url, 0, b"0123456789").status_code == 404
+        r = bob.post("/v1/jobs", json={"dataset_id": dataset["id"], "config": {}})
+        assert r.status_code in (404, 422)
+        r = bob.post("/v1/jobs", json={"dataset_id": dataset["id"], "config": job["config"]})
+        assert r.status_code == 404
+        assert bob.get("/v1/jobs").json()["total"] == 0
+        assert bob.get("/v1/datasets").json()["items"] == []
+    with authed.client(tokens["alice"]) as alice:  # and alice still has all of it
+        assert alice.get(links["results"]).status_code == 200
+        assert alice.head(upload_url, headers=TUS).status_code == 200
+        assert alice.get("/v1/jobs").json()["total"] == 1
+
+
+def test_open_mode_ends_once_a_token_exists(live):
+    with live.client() as c:
+        assert c.get("/v1/jobs").status_code == 200
+        assert c.get("/v1/service-info").json()["auth"] == "open"
+        token = live.store.create_token("carol")
+        assert c.get("/v1/jobs").status_code == 401
+        assert c.get("/v1/jobs", headers={"Authorization": f"Bearer {token}"}).status_code == 200
+        assert c.get("/v1/service-info").json()["auth"] == "bearer"
+
+
+@pytest.mark.anyio
+async def test_refuses_to_start_open_on_a_public_address(tmp_path):
+    app = create_app(Settings(storage_dir=tmp_path, host="0.0.0.0"))
+    with pytest.raises(OpenModeRefused, match="icgd token create"):
+        async with app.router.lifespan_context(app):
+            pass
+
+
+@pytest.mark.anyio
+async def test_starts_on_a_public_address_once_a_token_exists(tmp_path):
+    from worker.store import open_store
+
+    settings = Settings(storage_dir=tmp_path, host="0.0.0.0")
+    with open_store(settings.store_url) as store:
+        store.create_token("alice")
+    app = create_app(settings)
+    async with app.router.lifespan_context(app):
+        assert app.state.service.settings.host == "0.0.0.0"
+
+
+def test_loopback_addresses():
+    assert all(is_loopback(h) for h in ("127.0.0.1", "127.1.2.3", "::1", "[::1]", "localhost"))
+    assert not any(is_loopback(h) for h in ("0.0.0.0", "::", "10.0.0.1", "example", ""))
+
+
+def test_token_cli_prints_a_working_token(tmp_path):
+    storage = tmp_path / "storage"
+    with live_server(storage, tokens={}) as server:
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "icgd",
+                "token",
+                "create",
+                "--user",
+                "dave",
+                "--storage",
+                str(storage),
+            ],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        token = out.stdout.strip()
+        assert token
+        assert "\n" not in token
+        assert "shown only this once" in out.stderr
+        with server.client(token) as c:
+            assert c.get("/v1/jobs").status_code == 200
+        assert server.store.user_for_token(token) == "dave"
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "icgd",
+            "token",
+            "create",
+            "--user",
+            "a b",
+            "--storage",
+            str(storage),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2
+    assert "--user" in bad.stderr
