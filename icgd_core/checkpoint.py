@@ -27,6 +27,11 @@ _ARRAY_FIELDS = (
 )
 
 
+def _previous(path: Path) -> Path:
+    """Where :meth:`Checkpoint.save` keeps the previous checkpoint while replacing it."""
+    return path.parent / f".{path.name}.old"
+
+
 @dataclass(frozen=True)
 class Checkpoint:
     """A snapshot of the workflow between two iterations.
@@ -60,6 +65,8 @@ class Checkpoint:
         """Write the checkpoint directory at ``path`` atomically (replacing an older one)."""
         final = Path(path)
         final.parent.mkdir(parents=True, exist_ok=True)
+        for stale in final.parent.glob(f".{final.name}.tmp-*"):
+            shutil.rmtree(stale, ignore_errors=True)  # left by a save that was killed
         temporary = final.parent / f".{final.name}.tmp-{uuid.uuid4().hex}"
         temporary.mkdir()
         try:
@@ -84,8 +91,11 @@ class Checkpoint:
                 json.dump(scalars, f)
                 f.flush()
                 os.fsync(f.fileno())
-            old = final.parent / f".{final.name}.old-{uuid.uuid4().hex}"
+            # Between these two renames only the previous checkpoint exists, as ``old``;
+            # :meth:`load` falls back to it, so a kill at any instant leaves one to resume.
+            old = _previous(final)
             if final.exists():
+                shutil.rmtree(old, ignore_errors=True)
                 os.replace(final, old)
             os.replace(temporary, final)
             shutil.rmtree(old, ignore_errors=True)
@@ -93,10 +103,19 @@ class Checkpoint:
             shutil.rmtree(temporary, ignore_errors=True)
         return final
 
+    @staticmethod
+    def exists(path: str | os.PathLike) -> bool:
+        """Whether :meth:`load` finds a checkpoint at ``path``."""
+        root = Path(path)
+        return (root / "state.json").exists() or (_previous(root) / "state.json").exists()
+
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Checkpoint":
-        """Read a checkpoint directory written by :meth:`save`."""
+        """Read a checkpoint directory written by :meth:`save` (or the one it was replacing,
+        if a save was interrupted between its two renames)."""
         root = Path(path)
+        if not root.exists() and _previous(root).exists():
+            root = _previous(root)
         with open(root / "state.json") as f:
             scalars = json.load(f)
         groups: dict[str, dict[str, np.ndarray]] = {

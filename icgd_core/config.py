@@ -19,27 +19,28 @@ from icgd_core.physics import (
 )
 
 __all__ = [
-    "ConfigError",
-    "Mode",
-    "DataFormat",
-    "CalibrationMethod",
-    "Device",
-    "Precision",
     "AberrationsConfig",
-    "ExperimentConfig",
-    "DataConfig",
-    "CalibrationConfig",
-    "EngineConfig",
-    "PositionsConfig",
-    "ScheduleConfig",
     "AffineConfig",
-    "LineConfig",
-    "LPFConfig",
-    "HPFConfig",
-    "ReconstructionConfig",
-    "example_config",
-    "check_geometry",
+    "CalibrationConfig",
+    "CalibrationMethod",
+    "ConfigError",
+    "DataConfig",
+    "DataFormat",
+    "Device",
+    "EngineConfig",
+    "ExperimentConfig",
     "Geometry",
+    "HPFConfig",
+    "LPFConfig",
+    "LineConfig",
+    "LowFrequencySource",
+    "Mode",
+    "PositionsConfig",
+    "Precision",
+    "ReconstructionConfig",
+    "ScheduleConfig",
+    "check_geometry",
+    "example_config",
 ]
 
 
@@ -286,11 +287,22 @@ class LPFConfig(_Strict):
     """k_l as a fraction of the first (nearest significant) Bragg peak of the object; (0, 1)."""
 
 
+class LowFrequencySource(StrEnum):
+    """Where the stage-4 positions take their spatial frequencies below k_l from."""
+
+    STAGE2 = "stage2"
+    """The positions at B (the paper: the LPF stage owns those frequencies)."""
+    STAGE3 = "stage3"
+    """The positions at C: stage 3's plain GD refines them once the jitter is corrected."""
+
+
 class HPFConfig(_Strict):
     """High-pass-filter constraint for scan noise, applied once at iteration C."""
 
     enabled: bool = True
     """Apply the HPF constraint at the end of stage 3 (else stage 3 is skipped)."""
+    low_frequencies: LowFrequencySource = LowFrequencySource.STAGE3
+    """``stage2``: restart from B's low frequencies (paper); ``stage3``: keep stage 3's."""
     threshold: Annotated[float, Field(gt=1, le=1000)] = 5.0
     """Power above this multiple of its radial bin's mean marks a Bragg peak; (1, 1000]."""
 
@@ -319,7 +331,7 @@ class ReconstructionConfig(_Strict):
     hpf: HPFConfig = HPFConfig()
     """HPF constraint."""
     mode: Mode = Mode.ICGD
-    """``icgd`` (the protocol), ``gd`` (conventional GD in stage 2) or ``none`` (positions fixed)."""
+    """``icgd`` (the protocol), ``gd`` (conventional GD in stages 2–3) or ``none`` (fixed)."""
     seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 0
     """Seed of the run's random generator (batch order)."""
 

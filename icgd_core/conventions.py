@@ -20,7 +20,7 @@
 
 import numpy as np
 
-__all__ = ["COMPLEX", "REAL", "POSITION"]
+__all__ = ["COMPLEX", "POSITION", "REAL"]
 
 COMPLEX = np.complex64
 REAL = np.float32

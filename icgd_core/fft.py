@@ -7,7 +7,7 @@ carries the same number of electrons as its diffraction pattern.
 import numpy as np
 import scipy.fft
 
-__all__ = ["fft2", "ifft2", "fftfreq_grid", "default_workers"]
+__all__ = ["default_workers", "fft2", "fftfreq_grid", "ifft2"]
 
 
 def default_workers() -> int:

@@ -12,13 +12,13 @@ from icgd_core.fft import fftfreq_grid, ifft2
 
 __all__ = [
     "Aberrations",
-    "wavelength_A",
-    "real_space_pixel_A",
-    "detector_pixel_invA",
     "aperture_radius_px",
-    "make_probe",
+    "detector_pixel_invA",
     "fourier_shift",
+    "make_probe",
+    "real_space_pixel_A",
     "shift_ramps",
+    "wavelength_A",
 ]
 
 _H = 6.62607015e-34  # Planck constant, J s

@@ -22,7 +22,7 @@ import zarr
 
 from icgd_core.workflow_types import ReconstructionResult
 
-__all__ = ["write_results", "RESULT_KEYS", "software_version"]
+__all__ = ["RESULT_KEYS", "software_version", "write_results"]
 
 RESULT_KEYS = (
     "object",

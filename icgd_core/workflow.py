@@ -20,7 +20,7 @@ import numpy as np
 
 from icgd_core.calibration import apply_to_patterns, apply_to_positions, calibrate
 from icgd_core.checkpoint import Checkpoint
-from icgd_core.config import Mode, ReconstructionConfig, check_geometry
+from icgd_core.config import LowFrequencySource, Mode, ReconstructionConfig, check_geometry
 from icgd_core.constraints import (
     affine_component,
     affine_field,
@@ -40,13 +40,13 @@ from icgd_core.workflow_types import (
 )
 
 __all__ = [
-    "reconstruct",
-    "stage_plan",
-    "Stage",
+    "Checkpoint",
     "ProgressReport",
     "ReconstructionResult",
     "ReconstructionStopped",
-    "Checkpoint",
+    "Stage",
+    "reconstruct",
+    "stage_plan",
 ]
 
 _SHIFT_CLASSES = ("affine", "line", "lpf", "hpf", "unconstrained")
@@ -211,11 +211,18 @@ class _Run:
         """At C (``icgd``): HPF on the stage-3 shifts, then restart from the state saved at B."""
         saved = self.saved_b
         accumulated = self.state.positions_A - saved["positions_A"]
+        step_A, k_cut = self.config.experiment.scan_step_A, self._k_cut()
         d_hpf = hpf_component(
-            accumulated, self.scan_shape, self.config.experiment.scan_step_A, self._k_cut(),
-            self.config.hpf.threshold,
+            accumulated, self.scan_shape, step_A, k_cut, self.config.hpf.threshold
         )
         self.shifts["hpf"] = d_hpf
+        source = self.config.hpf.low_frequencies
+        if source is LowFrequencySource.STAGE3:
+            d_low = lpf_component(accumulated, self.scan_shape, step_A, k_cut)
+            self.shifts["lpf"] += d_low
+            d_hpf = d_hpf + d_low
+        elif source is not LowFrequencySource.STAGE2:
+            raise ValueError(f"unknown hpf.low_frequencies {source!r}")
         before = self.state.positions_A
         self.state = ensure_margin(
             dataclasses.replace(

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Stage", "ProgressReport", "ReconstructionResult", "ReconstructionStopped"]
+__all__ = ["ProgressReport", "ReconstructionResult", "ReconstructionStopped", "Stage"]
 
 
 class Stage(StrEnum):

@@ -200,7 +200,7 @@ class _Job:
 
     # -- the run --------------------------------------------------------------------------
     def _resume_point(self, config: ReconstructionConfig) -> Checkpoint | None:
-        if not (self.checkpoint_dir / "state.json").exists():
+        if not Checkpoint.exists(self.checkpoint_dir):
             return None
         try:
             checkpoint = Checkpoint.load(self.checkpoint_dir)

@@ -2,12 +2,15 @@
 
 Loop (every `poll_s`): reap children that ended, watch the running jobs (a cancel request
 not honoured within `cancel_grace_s` gets SIGTERM, then SIGKILL after `kill_grace_s`),
-sweep expired leases every `reclaim_every_s`, and claim jobs for the free slots.  A child
-that dies without recording the job's end (killed by the kernel's OOM killer, a crash)
-fails the job as `system_error` naming the signal or exit code; a child stopped by us has
-its job released.  `stop()` (SIGTERM/SIGINT under `python -m worker`) asks every child to
-checkpoint and stop, SIGKILLs those still running after `shutdown_grace_s`, and releases
-their jobs back to the queue.
+sweep expired leases every `reclaim_every_s`, and claim jobs for the free slots.
+
+A child that dies without recording the job's end (`kill -9`, the kernel's OOM killer, a
+crash) has its job requeued with the attempt counted (`JobStore.requeue`): the next claim is
+attempt + 1 and resumes from the checkpoint on disk; on the last allowed attempt the job
+fails as `worker_lost`, naming the signal or exit code.  A child stopped by us has its job
+released (the attempt is given back).  `stop()` (SIGTERM/SIGINT under `python -m worker`)
+asks every child to checkpoint and stop, SIGKILLs those still running after
+`shutdown_grace_s`, and releases their jobs back to the queue.
 
 While a child lives, the supervisor renews its lease too (the child may be importing, loading
 a large dataset or inside one long iteration); an expired lease therefore means the host or
@@ -76,7 +79,7 @@ class WorkerSettings:
 
 
 def describe_exit(returncode: int, log_path: Path | None) -> str:
-    """Why a child ended without recording the job's end, for the job's error detail."""
+    """Why a child ended without recording the job's end (the job's message or error)."""
     see = f"; see {log_path}" if log_path is not None else ""
     if returncode < 0:
         number = -returncode
@@ -293,12 +296,37 @@ class Supervisor:
             ):
                 ended = store.release(slot.job_id, slot.worker_id)
                 _log.info("job %s: released (%s)", slot.job_id, ended.status)
-            else:
-                detail = describe_exit(returncode, slot.log_path)
+            elif returncode == ChildExit.BAD_SPEC:  # retrying cannot help
+                detail = (
+                    f"the job process refused the spec the worker gave it (exit {returncode}):"
+                    " the worker and worker.child differ in version; see"
+                    f" {slot.log_path}"
+                )
                 store.fail(slot.job_id, slot.worker_id, ErrorKind.SYSTEM_ERROR, detail)
                 _log.error("job %s: %s", slot.job_id, detail)
+            else:
+                self._requeue(store, slot, describe_exit(returncode, slot.log_path))
         except StoreError as exc:  # e.g. the lease was taken over meanwhile
             _log.warning("job %s: could not settle: %s", slot.job_id, exc)
+
+    @staticmethod
+    def _requeue(store: JobStore, slot: _Slot, detail: str) -> None:
+        """The child died unexpectedly: queue the job again, or fail it on its last attempt."""
+        ended = store.requeue(slot.job_id, slot.worker_id, detail)
+        if ended.status == JobStatus.QUEUED:
+            _log.warning(
+                "job %s: attempt %d of %d lost (%s); requeued to resume from its checkpoint",
+                slot.job_id,
+                ended.attempt,
+                ended.max_attempts,
+                detail,
+            )
+        elif ended.status == JobStatus.FAILED:
+            _log.error("job %s: %s", slot.job_id, ended.error.detail if ended.error else detail)
+        elif ended.status == JobStatus.CANCELLED:
+            _log.info("job %s: cancelled (its process died: %s)", slot.job_id, detail)
+        else:
+            raise AssertionError(f"requeue left job {slot.job_id} {ended.status}")
 
     def _shutdown(self, store: JobStore) -> None:
         self._stopping = True

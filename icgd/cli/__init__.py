@@ -11,7 +11,7 @@ import argparse
 import importlib
 import sys
 
-__all__ = ["main", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "EXIT_SERVER", "EXIT_UNREACHABLE"]
+__all__ = ["EXIT_FAILED", "EXIT_OK", "EXIT_SERVER", "EXIT_UNREACHABLE", "EXIT_USAGE", "main"]
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -22,6 +22,19 @@ EXIT_INTERRUPTED = 130
 
 _COMMAND_MODULES = (
     "config",
+    "simulate",
+    "reconstruct",
+    "worker",
+    "serve",
+    "token",
+    "openapi",
+    "upload",
+    "submit",
+    "status",
+    "watch",
+    "cancel",
+    "download",
+    "demo",
 )
 
 

@@ -85,14 +85,14 @@ def test_geometry_of_the_bundled_experiment():
 def test_probe_larger_than_window_is_rejected():
     data = _base()
     data["experiment"]["defocus_A"] = 400.0  # 400 Å × 30 mrad = 12 Å radius > 22 Å window
-    with pytest.raises(ConfigError, match="experiment.defocus_A"):
+    with pytest.raises(ConfigError, match=r"experiment\.defocus_A"):
         check_geometry(ReconstructionConfig.model_validate(data), (64, 64))
 
 
 def test_aperture_larger_than_detector_is_rejected():
     data = _base()
     data["experiment"]["semiangle_mrad"] = 70.0  # 36.9 px radius on a 64 px detector
-    with pytest.raises(ConfigError, match="experiment.semiangle_mrad"):
+    with pytest.raises(ConfigError, match=r"experiment\.semiangle_mrad"):
         check_geometry(ReconstructionConfig.model_validate(data), (64, 64))
 
 

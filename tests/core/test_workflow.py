@@ -71,13 +71,21 @@ def test_mode_none_never_moves_positions(small):
     assert not any(np.any(s) for s in result.shifts.values())
 
 
-def test_icgd_restarts_from_b_with_hpf_shifts(small):
+@pytest.mark.parametrize("low_frequencies", ["stage2", "stage3"])
+def test_icgd_restarts_from_b_with_hpf_shifts(small, low_frequencies):
+    """Stage 4 starts from B moved by the HPF shifts (plus stage 3's low frequencies if
+    asked), and the per-class shifts add up to the total correction."""
     sim, dataset = small
-    result = reconstruct(dataset, _config(sim, calibration={"enabled": False}))
+    config = _config(sim, calibration={"enabled": False}, hpf={"low_frequencies": low_frequencies})
+    result = reconstruct(dataset, config)
+    restart = result.positions_final_A - result.positions_history["stage2"]
+    if low_frequencies == "stage2":
+        np.testing.assert_allclose(restart, result.shifts["hpf"], atol=1e-12)
+    else:
+        assert np.abs(restart - result.shifts["hpf"]).max() > 1e-6
+    constrained = sum(result.shifts[k] for k in ("affine", "line", "lpf", "hpf"))
     np.testing.assert_allclose(
-        result.positions_final_A,
-        result.positions_history["stage2"] + result.shifts["hpf"],
-        atol=1e-12,
+        result.positions_final_A, result.positions_calibrated_A + constrained, atol=1e-9
     )
 
 
@@ -131,3 +139,20 @@ def test_results_store_opens_with_zarr(small, tmp_path):
     # writing again replaces the group whole and leaves no temporary siblings behind
     write_results(result, path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.zarr"]
+
+
+def test_checkpoint_survives_a_save_killed_between_its_renames(small, tmp_path):
+    """A kill after the old checkpoint was moved aside but before the new one arrived leaves
+    only the old one; ``load`` must still find it (and a later save must clean up)."""
+    sim, dataset = small
+    captured = []
+    reconstruct(dataset, _config(sim), checkpoint_every=4, on_checkpoint=captured.append)
+    path = tmp_path / "checkpoint"
+    captured[0].save(path)
+    path.rename(tmp_path / ".checkpoint.old")  # the state between the two renames
+    (tmp_path / ".checkpoint.tmp-dead").mkdir()  # a half-written save
+    assert Checkpoint.exists(path)
+    assert Checkpoint.load(path).next_iteration == captured[0].next_iteration
+    captured[1].save(path)
+    assert Checkpoint.load(path).next_iteration == captured[1].next_iteration
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint"]

@@ -15,6 +15,7 @@ import sys
 import time
 import zipfile
 from collections.abc import Iterator
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import httpx
@@ -244,11 +245,6 @@ def _child_pids(parent: int) -> list[int]:
     return found
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="worker.supervisor fails a job whose child died of a signal (system_error) instead "
-    "of requeueing it to resume from its checkpoint while attempts remain",
-)
 def test_killed_job_process_resumes_from_its_checkpoint(served, simulation, dataset):
     url, storage, proc = served
     sim, _ = simulation
@@ -260,11 +256,40 @@ def test_killed_job_process_resumes_from_its_checkpoint(served, simulation, data
         doc = _wait(
             c, job["links"]["self"], lambda d: d["stage"] == "stage2" and checkpoint.exists()
         )
-        assert doc["stage"] == "stage2"
+        assert (doc["status"], doc["attempt"]) == ("running", 1)
         children = _child_pids(proc.pid)
         assert len(children) == 1
-        os.kill(children[0], signal.SIGKILL)
-        final = _wait(c, job["links"]["self"], lambda d: d["status"] == "succeeded", 300)
-        assert final["attempt"] >= 2
-        log = storage / "jobs" / job["id"] / "logs"
-        assert any("resuming from the checkpoint" in p.read_text() for p in log.iterdir())
+        killed_at = datetime.now(UTC)
+        os.kill(children[0], signal.SIGKILL)  # kill -9, or the kernel's OOM killer
+        saved_at = json.loads(checkpoint.read_text())["next_iteration"]  # nothing writes now
+        assert schedule["A"] < saved_at < schedule["B"]
+
+        resumed = []  # status documents written by the second attempt's own iterations
+        while (doc := c.get(job["links"]["self"]).json())["status"] in ("queued", "running"):
+            assert datetime.now(UTC) - killed_at < timedelta(seconds=300), doc
+            if doc["attempt"] == 2 and ": iteration " in (doc["message"] or ""):
+                resumed.append(doc)
+            time.sleep(0.05)
+        assert doc["status"] == "succeeded", doc["error"]
+        assert doc["attempt"] == 2  # the job table counts the lost attempt
+
+    logs = storage / "jobs" / job["id"] / "logs"
+    assert "resuming from the checkpoint at iteration" not in (logs / "attempt-1.log").read_text()
+    assert (
+        f"resuming from the checkpoint at iteration {saved_at}"
+        in (logs / "attempt-2.log").read_text()
+    )
+    # Attempt 2 never ran stage 1 again nor an iteration of stage 2 before the checkpoint.
+    assert resumed, "no progress of the second attempt was seen"
+    assert {d["stage"] for d in resumed} <= {"stage2", "stage3", "stage4"}
+    stage2_done = [s["iteration"] for d in resumed for s in d["stages"] if s["name"] == "stage2"]
+    assert min(stage2_done) >= saved_at - schedule["A"]
+    stages = {s["name"]: s for s in doc["stages"]}
+    assert _when(stages["stage1"]["finished"]) < killed_at  # its history is attempt 1's
+    assert _when(stages["stage2"]["started"]) < killed_at
+    assert all(s["status"] == "done" for s in doc["stages"])
+    assert doc["progress"] == 1.0
+
+
+def _when(iso: str) -> datetime:
+    return datetime.fromisoformat(iso)

@@ -49,6 +49,16 @@ def _status(store: JobStore, job_id: str, *wanted: JobStatus):
     return job if job.status in wanted else None
 
 
+def _iterating(store: JobStore, job_id: str, attempt: int) -> bool:
+    """Whether the child of `attempt` runs iterations (its own progress, not an older one)."""
+    job = store.get_job(job_id)
+    return (
+        job.status == JobStatus.RUNNING
+        and job.attempt == attempt
+        and ": iteration " in (job.progress.get("message") or "")
+    )
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -135,16 +145,23 @@ def test_cancel_stops_a_running_job_and_keeps_partial_results(
     assert not (Path(done.result_path).parent / "checkpoint").exists()
 
 
-def test_a_child_killed_by_a_signal_fails_the_job_naming_it(db, tiny_data, tmp_path):
-    job = db.create_job("alice", add_ready_dataset(db, tiny_data.path), tiny_data.config(LONG))
+def test_a_child_killed_on_its_last_attempt_fails_the_job_worker_lost(db, tiny_data, tmp_path):
+    dataset = add_ready_dataset(db, tiny_data.path)
+    job = db.create_job("alice", dataset, tiny_data.config(LONG), max_attempts=2)
     with running_supervisor(_url(db), tmp_path / "storage") as supervisor:
-        wait_for("5 iterations", lambda: _iteration(db, job.id) >= 5)
-        pid = supervisor.running()[job.id]
-        os.kill(pid, signal.SIGKILL)  # what the kernel's OOM killer does
+        for attempt in (1, 2):
+            wait_for(
+                f"attempt {attempt} iterating",
+                lambda a=attempt: _iterating(db, job.id, a),
+            )
+            os.kill(supervisor.running()[job.id], signal.SIGKILL)  # what the OOM killer does
         failed = wait_for("failed", lambda: _status(db, job.id, JobStatus.FAILED), 30)
-    assert failed.error.kind is ErrorKind.SYSTEM_ERROR
-    assert "killed by SIGKILL (9)" in failed.error.detail
+        wait_for("the child to be reaped", lambda: supervisor.running() == {}, 30)
+    assert failed.attempt == 2
+    assert failed.error.kind is ErrorKind.WORKER_LOST
+    assert failed.error.detail.startswith("the job process was killed by SIGKILL (9)")
     assert "out-of-memory" in failed.error.detail
+    assert "last allowed attempt (2 of 2)" in failed.error.detail
 
 
 def test_an_unresponsive_child_is_terminated_then_killed_on_cancel(db, tiny_data, tmp_path):

@@ -7,6 +7,8 @@ import os
 import signal
 import subprocess
 import sys
+import time
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -151,3 +153,49 @@ def test_a_killed_worker_loses_the_lease_and_the_job_resumes_elsewhere(
     assert resumed_at >= saved_at
     assert resumed_at % 20 == 0
     _assert_same_result(done.result_path, reference)
+
+
+def test_a_killed_job_process_is_requeued_and_resumes_from_its_checkpoint(
+    store, tiny_data, tmp_path, reference
+):
+    url = f"sqlite://{store.path}"
+    storage = tmp_path / "storage"
+    job = store.create_job(
+        "alice", add_ready_dataset(store, tiny_data.path), tiny_data.config(TOTAL)
+    )
+    checkpoint = storage / "jobs" / job.id / "checkpoint" / "state.json"
+    seen = []
+    with running_supervisor(url, storage) as supervisor:  # FAST: a checkpoint every 10
+        wait_for(
+            "stage 2 past a checkpoint",
+            lambda: (
+                store.get_job(job.id).progress.get("stage") == "stage2"
+                and _iteration(store, job.id) >= 30
+                and checkpoint.exists()
+            ),
+        )
+        killed_at = datetime.now(UTC)
+        os.kill(supervisor.running()[job.id], signal.SIGKILL)  # kill -9, or the OOM killer
+        saved_at = json.loads(checkpoint.read_text())["next_iteration"]
+        while (now := store.get_job(job.id)).status in ("queued", "running"):
+            ours = now.attempt == 2 and ": iteration " in (now.progress.get("message") or "")
+            if ours and now.status == "running" and now.progress not in seen:
+                seen.append(now.progress)  # written by the second attempt's own iterations
+            time.sleep(0.01)
+    done = store.get_job(job.id)
+    assert done.status is JobStatus.SUCCEEDED, done.error
+    assert done.attempt == 2  # the kill used up one attempt; the job table says so
+    assert saved_at >= 30
+    log = (storage / "jobs" / job.id / "logs" / "attempt-2.log").read_text()
+    assert f"resuming from the checkpoint at iteration {saved_at}" in log
+
+    # The second attempt's progress never went back to an iteration before the checkpoint.
+    assert len(seen) >= 2
+    assert min(p["iteration"] for p in seen) >= saved_at - 1
+    assert {p["stage"] for p in seen} <= {"stage2", "stage3", "stage4"}
+    # The history of the stages done before the kill is the first attempt's.
+    stages = {s["name"]: s for s in done.progress["stages"]}
+    for name in ("calibration", "stage1"):
+        assert datetime.fromisoformat(stages[name]["finished"]) < killed_at
+    assert datetime.fromisoformat(stages["stage2"]["started"]) < killed_at
+    _assert_same_result(done.result_path, reference)  # as if never interrupted

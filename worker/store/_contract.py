@@ -90,8 +90,9 @@ class JobError:
 class Job:
     """One reconstruction job as stored.
 
-    `attempt` counts the claims of this job (0 while never started); a lease that expires
-    hands the job to the next claimer with `attempt + 1`, up to `max_attempts`.
+    `attempt` counts the claims of this job (0 while never started); a lease that expires, or
+    a `requeue` after its process died, hands the job to the next claimer with `attempt + 1`,
+    up to `max_attempts` (`release` gives the attempt back instead).
     `progress` is the worker's last progress document (progress, stage, stages, message,
     eta_s).  `worker_id` is the current holder, or the last one once the job is finished.
     """

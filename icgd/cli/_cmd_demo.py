@@ -1,0 +1,319 @@
+"""``icgd demo [--quick] [--out DIR]``: the whole service on one machine, end to end.
+
+Starts ``icgd serve`` (server + worker) on a temporary folder and a free loopback port,
+simulates a MoS2-like 4D-STEM dataset with a mixture of scan errors (affine, flags and skips,
+a smooth distortion, jitter), uploads it over HTTP, runs an iCGD job and a conventional-GD job
+with the same schedule, follows them stage by stage, downloads the results and prints the RMS
+position error (mean translation removed) before correction, after conventional GD and after
+iCGD. Images of the phase and of the position corrections go to ``--out``.
+
+This command imports the numerical core (to simulate and to score); the client commands do not.
+"""
+
+import argparse
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+__all__ = ["FULL", "QUICK", "DemoPlan", "register", "rms_error_A"]
+
+
+@dataclass(frozen=True)
+class DemoPlan:
+    """Size of the simulated dataset and the iteration schedule of both jobs."""
+
+    scan_shape: tuple[int, int]
+    """``(Ny, Nx)`` scan points."""
+    detector_px: int
+    """Detector side K, pixels."""
+    detector_pixel_mrad: float
+    """Detector pixel, mrad (the bright-field disc, 30 mrad, spans ≈ K/2 pixels)."""
+    schedule: dict[str, int]
+    """``A, B, C, final`` of both jobs."""
+    pieces_every: int
+    """Line constraint: one more piece per row every this many stage-2 iterations."""
+    dose_e_per_A2: float | None = 1e6
+    """Electron dose, e/Å², with Poisson counting noise as in any experiment (1e6 e/Å² at a
+    0.3 Å step: 9·10⁴ electrons per pattern); none = noise-free intensities."""
+    seed: int = 2023
+    """Seed of the simulation's random generator."""
+
+
+QUICK = DemoPlan(
+    scan_shape=(16, 16),
+    detector_px=32,
+    detector_pixel_mrad=3.795,
+    schedule={"A": 5, "B": 85, "C": 115, "final": 5},
+    pieces_every=25,
+)
+"""For the test suite: well under a minute on two cores."""
+
+FULL = DemoPlan(
+    scan_shape=(32, 32),
+    detector_px=64,
+    detector_pixel_mrad=1.8975,
+    schedule={"A": 10, "B": 130, "C": 170, "final": 10},
+    pieces_every=40,
+)
+"""The README's demo: the size of the bundled multislice dataset, a few minutes on two cores."""
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "demo",
+        help="run the service end to end on simulated data: iCGD vs conventional GD",
+        description=__doc__.split("\n\n", 2)[1],
+    )
+    parser.add_argument("--quick", action="store_true", help="a small dataset (< 1 min)")
+    parser.add_argument(
+        "--out", type=Path, default=Path("icgd-demo"), help="folder for images and results"
+    )
+    parser.add_argument(
+        "--serve", action="store_true",
+        help="keep the server running afterwards to browse the job pages (Ctrl-C stops it)",
+    )
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    parser.set_defaults(run=_run)
+
+
+def rms_error_A(positions_A: Any, truth_A: Any) -> float:
+    """RMS length of ``positions − truth`` (both ``(N, 2)`` Å) after removing the mean
+    translation, which no ptychographic reconstruction can determine."""
+    import numpy as np
+
+    diff = np.asarray(positions_A, dtype=np.float64) - np.asarray(truth_A, dtype=np.float64)
+    diff -= diff.mean(axis=0)
+    return float(np.sqrt(np.mean(np.sum(diff**2, axis=1))))
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@contextlib.contextmanager
+def _embedded_server(storage: Path, log_path: Path) -> Iterator[str]:
+    """``icgd serve`` on a free loopback port; yields its URL, stops it on exit."""
+    import httpx
+
+    port = _free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ICGD_")}
+    env["PYTHONUNBUFFERED"] = "1"
+    with log_path.open("wb") as log:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "icgd", "serve", "--storage", str(storage), "--port", str(port)],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60.0
+        while True:
+            if process.poll() is not None:
+                raise _DemoError(f"icgd serve exited with code {process.returncode}", log_path)
+            with contextlib.suppress(httpx.TransportError):
+                if httpx.get(f"{url}/healthz", timeout=2.0).status_code == 200:
+                    break
+            if time.monotonic() > deadline:
+                raise _DemoError("icgd serve did not answer /healthz within 60 s", log_path)
+            time.sleep(0.1)
+        yield url
+    finally:
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+            try:
+                process.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait(timeout=5)
+
+
+class _DemoError(RuntimeError):
+    def __init__(self, message: str, log_path: Path | None = None):
+        tail = ""
+        if log_path is not None and log_path.exists():
+            lines = log_path.read_text(errors="replace").splitlines()[-25:]
+            tail = "\nserver log (last lines):\n" + "\n".join(f"  {line}" for line in lines)
+        super().__init__(message + tail)
+
+
+def _simulate(plan: DemoPlan, path: Path):
+    import numpy as np
+
+    from icgd_core.io import write_simulation_h5
+    from icgd_core.simulate import ErrorCase, SimulationParams, simulate
+
+    params = SimulationParams(
+        scan_shape=plan.scan_shape,
+        detector_px=plan.detector_px,
+        detector_pixel_mrad=plan.detector_pixel_mrad,
+        scan_step_A=0.3,
+        dose_e_per_A2=plan.dose_e_per_A2,
+    )
+    sim = simulate(ErrorCase.MIXTURE, params, np.random.default_rng(plan.seed))
+    write_simulation_h5(sim, path)
+    return sim
+
+
+def _config(sim, plan: DemoPlan, mode: str) -> dict[str, Any]:
+    config = sim.to_config().model_dump(mode="json")
+    config["mode"] = mode
+    config["schedule"] = dict(plan.schedule)
+    config["line"] = {**config["line"], "pieces_every": plan.pieces_every}
+    return config
+
+
+def _phase_png(obj: Any, path: Path) -> None:
+    import numpy as np
+    from PIL import Image
+
+    phase = np.angle(np.asarray(obj))
+    lo, hi = np.percentile(phase, [0.5, 99.5])
+    scaled = np.clip((phase - lo) / max(hi - lo, 1e-12), 0, 1)
+    image = Image.fromarray((255 * scaled).astype(np.uint8))
+    scale = max(1, 512 // max(image.size))
+    image.resize((image.width * scale, image.height * scale), Image.NEAREST).save(path)
+
+
+def _corrections_png(nominal: Any, final: Any, truth: Any, path: Path) -> None:
+    """Arrows from each nominal position: the true error (grey) and the correction (red),
+    both with the mean translation removed and magnified so that they are visible."""
+    import numpy as np
+    from PIL import Image, ImageDraw
+
+    nominal = np.asarray(nominal, dtype=np.float64)
+    found = np.asarray(final, dtype=np.float64) - nominal
+    found -= found.mean(axis=0)
+    true = np.asarray(truth, dtype=np.float64) - nominal
+    true -= true.mean(axis=0)
+    size, margin = 640, 40
+    lo, hi = nominal.min(axis=0), nominal.max(axis=0)
+    span = float(max(hi - lo)) or 1.0
+    to_px = (size - 2 * margin) / span
+    step = span / max(1.0, np.sqrt(len(nominal)) - 1)
+    longest = float(max(np.abs(true).max(), np.abs(found).max(), 1e-9))
+    gain = 0.9 * step / longest
+    image = Image.new("RGB", (size, size), "white")
+    draw = ImageDraw.Draw(image)
+    for arrows, colour, width in ((true, (170, 170, 170), 4), (found, (200, 30, 30), 1)):
+        for r, d in zip(nominal, arrows, strict=True):
+            y0, x0 = margin + (r - lo) * to_px
+            y1, x1 = margin + (r + gain * d - lo) * to_px
+            draw.line([(x0, y0), (x1, y1)], fill=colour, width=width)
+            draw.ellipse([(x0 - 1, y0 - 1), (x0 + 1, y0 + 1)], fill=(0, 0, 0))
+    draw.text(
+        (8, 8), f"from each nominal position: grey = true error, red = correction (x{gain:.2g})",
+        fill=(0, 0, 0),
+    )
+    image.save(path)
+
+
+def _say(message: str) -> None:
+    print(message, flush=True)
+
+
+def _run(args: argparse.Namespace) -> int:
+    try:
+        return _demo(args)
+    except _DemoError as exc:
+        print(f"icgd demo: {exc}", file=sys.stderr)
+        return 4
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from icgd.client import Client, IcgdError
+
+    plan = QUICK if args.quick else FULL
+    out = args.out.expanduser().resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    progress = not args.quiet
+    started = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix="icgd-demo-") as tmp:
+        tmp_path = Path(tmp)
+        ny, nx = plan.scan_shape
+        dose = "noise-free" if plan.dose_e_per_A2 is None else f"{plan.dose_e_per_A2:.0e} e/Å²"
+        _say(f"simulating a MoS2-like {ny}×{nx} scan ({plan.detector_px}² detector, {dose}) "
+             "with a mixture of scan errors …")
+        data_path = tmp_path / "mos2_mixture.h5"
+        sim = _simulate(plan, data_path)
+        _say("starting the embedded server and worker (icgd serve) …")
+        log_path = tmp_path / "server.log"
+        with _embedded_server(tmp_path / "storage", log_path) as url, Client(
+            url, options=_client_options(tmp_path)
+        ) as client:
+            _say(f"server at {url}; job pages at {url}/ui/jobs")
+            try:
+                dataset = client.upload(data_path, name="demo MoS2 mixture", progress=progress)
+                info = dataset.info or {}
+                _say(f"uploaded dataset {dataset.id}: {info.get('format', '?')} "
+                     f"{info.get('shape', '?')} {info.get('dtype', '')}")
+                jobs = {
+                    mode: client.submit(dataset, _config(sim, plan, mode), labels={"demo": mode})
+                    for mode in ("icgd", "gd")
+                }
+                finals = {}
+                for mode, job in jobs.items():
+                    _say(f"{_TITLES[mode]}: job {job.id}")
+                    job.wait(progress=progress)
+                    finals[mode] = _collect(job, mode, out)
+            except IcgdError as exc:
+                raise _DemoError(f"the demo failed: {exc}", log_path) from exc
+            rms = {
+                "nominal": rms_error_A(sim.positions_nominal_A, sim.positions_true_A),
+                **{mode: rms_error_A(finals[mode], sim.positions_true_A) for mode in finals},
+            }
+            _corrections_png(sim.positions_nominal_A, finals["icgd"], sim.positions_true_A,
+                             out / "icgd-corrections.png")
+            _corrections_png(sim.positions_nominal_A, finals["gd"], sim.positions_true_A,
+                             out / "gd-corrections.png")
+            _report(rms, out, time.monotonic() - started)
+            if args.serve:
+                _say(f"serving at {url}/ui/jobs — press Ctrl-C to stop")
+                with contextlib.suppress(KeyboardInterrupt):
+                    while True:
+                        time.sleep(3600)
+    return 0
+
+
+_TITLES = {"icgd": "iCGD", "gd": "conventional GD"}
+
+
+def _client_options(tmp_path: Path):
+    from icgd.client import ClientOptions
+
+    return ClientOptions(resume_file=tmp_path / "uploads.json")
+
+
+def _collect(job, mode: str, out: Path):
+    """Download the results and the previews; return the final positions (read over HTTP)."""
+    import numpy as np
+
+    job.download(out / f"{mode}-results.zip")
+    results = job.results()
+    final = np.asarray(results["positions/final"][:])
+    _phase_png(results["object"][:], out / f"{mode}-phase.png")
+    for name in ("phase", "positions", "error"):
+        with contextlib.suppress(Exception):
+            (out / f"{mode}-preview-{name}.png").write_bytes(job.preview(name))
+    return final
+
+
+def _report(rms: dict[str, float], out: Path, elapsed_s: float) -> None:
+    _say("")
+    _say("RMS position error, mean translation removed:")
+    _say(f"  before correction (nominal)  {rms['nominal']:.4f} Å")
+    _say(f"  after conventional GD        {rms['gd']:.4f} Å")
+    _say(f"  after iCGD                   {rms['icgd']:.4f} Å")
+    _say(f"residual_rms_A nominal={rms['nominal']:.6f} gd={rms['gd']:.6f} icgd={rms['icgd']:.6f}")
+    _say(f"images and results in {out} ({elapsed_s:.0f} s in all)")

@@ -1,0 +1,107 @@
+"""Accuracy benchmark: ``none``, ``gd`` and ``icgd`` on every simulated error class and on the
+shared multislice MoS2 datasets, with long schedules.
+
+    python tests/benchmarks/bench_accuracy.py [--scan 32] [--A 50 --B 650 --C 800 --final 50]
+
+Prints one row per (case, mode): nominal RMS error, residual RMS error (both after removing the
+mean translation, Å), iterations and seconds; the last line is
+``worst_icgd_over_nominal=<x> min_gd_over_icgd=<y>``.
+"""
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from icgd_core.config import ReconstructionConfig, example_config
+from icgd_core.io import dataset_from_simulation, load_dataset
+from icgd_core.simulate import ErrorCase, SimulationParams, simulate
+from icgd_core.workflow import reconstruct
+
+SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+MODES = ("none", "gd", "icgd")
+
+
+def rms_error_A(positions_A: np.ndarray, truth_A: np.ndarray) -> float:
+    """RMS distance after removing the mean translation, Å."""
+    error = positions_A - truth_A
+    error = error - error.mean(axis=0)
+    return float(np.sqrt(np.mean(np.sum(error**2, axis=1))))
+
+
+def _config(base: dict, mode: str, schedule: dict, calibration: bool,
+            low_frequencies: str) -> ReconstructionConfig:
+    data = json.loads(json.dumps(base))
+    data["hpf"]["low_frequencies"] = low_frequencies
+    data["mode"] = mode
+    data["schedule"] = schedule
+    data["calibration"]["enabled"] = calibration
+    data["line"]["pieces_every"] = max(1, (schedule["B"] - schedule["A"]) // 4)
+    return ReconstructionConfig.model_validate(data)
+
+
+def _cases(scan: int, detector_px: int):
+    params = SimulationParams(
+        scan_shape=(scan, scan),
+        detector_px=detector_px,
+        detector_pixel_mrad=1.8975 * 64 / detector_px,
+    )
+    for case in ErrorCase:
+        sim = simulate(case, params, np.random.default_rng(7))
+        base = json.loads(sim.to_config().model_dump_json())
+        yield case.value, dataset_from_simulation(sim), base
+    example = example_config()
+    for name in ("mos2_df0A_32x32_h_mixture.h5", "mos2_df0A_32x32_h_mixture_dose1e5.h5"):
+        path = SHARED / name
+        if path.exists():
+            dataset = load_dataset(path, example.data, example.experiment)
+            yield path.stem, dataset, json.loads(example.model_dump_json())
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--scan", type=int, default=32)
+    parser.add_argument("--detector", type=int, default=64)
+    parser.add_argument("--A", type=int, default=50)
+    parser.add_argument("--B", type=int, default=650)
+    parser.add_argument("--C", type=int, default=800)
+    parser.add_argument("--final", type=int, default=50)
+    parser.add_argument("--calibration", action="store_true", help="run stage 0 as well")
+    parser.add_argument("--only", default=None, help="comma-separated case names")
+    parser.add_argument("--low-frequencies", default="stage3", choices=("stage2", "stage3"),
+                        help="hpf.low_frequencies of the iCGD runs")
+    args = parser.parse_args(argv)
+    schedule = {"A": args.A, "B": args.B, "C": args.C, "final": args.final}
+    print(f"schedule {schedule} calibration={args.calibration} "
+          f"low_frequencies={args.low_frequencies}")
+    print(f"{'case':<40} {'nominal_A':>9} " + " ".join(f"{m + '_A':>9}" for m in MODES)
+          + f" {'iters':>6} {'seconds':>8}")
+    worst_icgd_over_nominal = 0.0
+    min_gd_over_icgd = float("inf")
+    for name, dataset, base in _cases(args.scan, args.detector):
+        if args.only and name not in args.only.split(","):
+            continue
+        truth = dataset.positions_true_A
+        nominal = rms_error_A(dataset.positions_nominal_A, truth)
+        residual = {}
+        started = time.perf_counter()
+        for mode in MODES:
+            config = _config(base, mode, schedule, args.calibration, args.low_frequencies)
+            result = reconstruct(dataset, config)
+            residual[mode] = rms_error_A(result.positions_final_A, truth)
+        seconds = time.perf_counter() - started
+        print(f"{name:<40} {nominal:9.4f} " + " ".join(f"{residual[m]:9.4f}" for m in MODES)
+              + f" {len(result.error):6d} {seconds:8.1f}", flush=True)
+        if nominal > 0:
+            worst_icgd_over_nominal = max(worst_icgd_over_nominal, residual["icgd"] / nominal)
+            min_gd_over_icgd = min(min_gd_over_icgd, residual["gd"] / residual["icgd"])
+    print(f"worst_icgd_over_nominal={worst_icgd_over_nominal:.3f} "
+          f"min_gd_over_icgd={min_gd_over_icgd:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
