@@ -36,6 +36,7 @@ __all__ = [
     "LowFrequencySource",
     "Mode",
     "PositionsConfig",
+    "Stage2Remainder",
     "Precision",
     "ReconstructionConfig",
     "ScheduleConfig",
@@ -219,6 +220,16 @@ class EngineConfig(_Strict):
     """FFT threads; none = every core this process may use."""
 
 
+class Stage2Remainder(StrEnum):
+    """What stage 2 does with the part of the GD shifts that no constraint claims."""
+
+    DISCARD = "discard"
+    """Positions move by the affine, line and LPF components only (the paper's stage 2)."""
+    APPLY = "apply"
+    """That part also moves the positions, as plain GD (the object is not deformed by it), so
+    scan noise is corrected while the constrained classes converge instead of biasing them."""
+
+
 class PositionsConfig(_Strict):
     """The gradient-descent position update (EQ5)."""
 
@@ -226,6 +237,9 @@ class PositionsConfig(_Strict):
     """Step size of the GD position update; (0, 10]."""
     max_step_px: Annotated[float, Field(gt=0, le=10)] | None = 0.5
     """Clip each raw GD step to this many object pixels per axis; none = no clipping."""
+    stage2_remainder: Stage2Remainder = Stage2Remainder.APPLY
+    """``apply``: the unclaimed (high-frequency) part of the GD shifts moves positions in stage 2
+    too; ``discard``: only the constrained components do (the paper)."""
 
 
 class ScheduleConfig(_Strict):

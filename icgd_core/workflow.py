@@ -2,7 +2,8 @@
 
 Stage 0: geometric calibration (optional). Stage 1, iterations ``[0, A)``: ePIE, positions fixed.
 Stage 2, ``[A, B)``: ePIE + GD shifts, constrained by the affine, line and LPF constraints, object
-deformed by the affine + LPF part. Stage 3, ``[B, C)``: ePIE + plain GD; at C the HPF constraint
+deformed by the affine + LPF part (the unclaimed rest moves positions as plain GD unless
+``positions.stage2_remainder`` is ``discard``). Stage 3, ``[B, C)``: ePIE + plain GD; at C the HPF constraint
 acts on ``positions_C − positions_B``. Stage 4: restore the state saved at B, move positions by
 the HPF shifts, refine object and probe for ``final`` iterations. Modes ``gd`` (stages 2–3 plain
 GD, no restore) and ``none`` (positions fixed) run the same schedule for comparison.
@@ -20,7 +21,13 @@ import numpy as np
 
 from icgd_core.calibration import apply_to_patterns, apply_to_positions, calibrate
 from icgd_core.checkpoint import Checkpoint
-from icgd_core.config import LowFrequencySource, Mode, ReconstructionConfig, check_geometry
+from icgd_core.config import (
+    LowFrequencySource,
+    Mode,
+    ReconstructionConfig,
+    Stage2Remainder,
+    check_geometry,
+)
 from icgd_core.constraints import (
     affine_component,
     affine_field,
@@ -182,6 +189,14 @@ class _Run:
             d_lpf = lpf_component(
                 residual, self.scan_shape, cfg.experiment.scan_step_A, self._k_cut()
             )
+            residual = residual - d_lpf
+        remainder_policy = cfg.positions.stage2_remainder
+        if remainder_policy is Stage2Remainder.APPLY:
+            d_rest = residual
+        elif remainder_policy is Stage2Remainder.DISCARD:
+            d_rest = np.zeros_like(d)
+        else:
+            raise ValueError(f"unknown positions.stage2_remainder {remainder_policy!r}")
         deformation = d_aff + d_lpf
         if np.any(deformation):
             deformed = deform_object(
@@ -192,7 +207,8 @@ class _Run:
         self.shifts["affine"] += d_aff
         self.shifts["line"] += d_line
         self.shifts["lpf"] += d_lpf
-        return d_aff + d_line + d_lpf
+        self.shifts["unconstrained"] += d_rest
+        return d_aff + d_line + d_lpf + d_rest
 
     def _k_cut(self) -> float:
         """k_l in 1/Å: from the config, or once from the object at the start of stage 2."""
@@ -267,7 +283,9 @@ class _Run:
             d = result.shifts_A
             if stage is Stage.STAGE2 and mode is Mode.ICGD:
                 update = self._constrained_update(d, stage_iteration)
-            elif mode in (Mode.ICGD, Mode.GD):
+            elif mode is Mode.ICGD:
+                update = d  # stage 3: undone at C but for its HPF (and low-frequency) part
+            elif mode is Mode.GD:
                 update = d
                 self.shifts["unconstrained"] += d
             else:

@@ -71,10 +71,12 @@ def test_icgd_keeps_error_free_positions(runs):
     assert runs(ErrorCase.NONE)["icgd"] <= FLOOR_A
 
 
-@pytest.mark.parametrize(
-    "case", [ErrorCase.SHEAR, ErrorCase.ROTATION, ErrorCase.FLAGS_SKIPS],
-    ids=["shear", "rotation", "flags_skips"],
-)
+NO_WORSE_THAN_GD = [
+    ErrorCase.SHEAR, ErrorCase.ROTATION, ErrorCase.FLAGS_SKIPS, ErrorCase.NOISE, ErrorCase.MIXTURE
+]
+
+
+@pytest.mark.parametrize("case", NO_WORSE_THAN_GD, ids=[c.value for c in NO_WORSE_THAN_GD])
 def test_icgd_no_worse_than_conventional_gd(runs, case):
     r = runs(case)
     assert r["icgd"] <= r["gd"], r

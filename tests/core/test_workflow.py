@@ -44,7 +44,8 @@ def test_stage_plan_follows_the_schedule(small):
 def test_progress_reports_every_iteration_in_stage_order(small):
     sim, dataset = small
     reports = []
-    result = reconstruct(dataset, _config(sim), callback=reports.append)
+    config = _config(sim, hpf={"low_frequencies": "stage2"})
+    result = reconstruct(dataset, config, callback=reports.append)
     assert reports[0].stage is Stage.CALIBRATION
     iterative = reports[1:]
     assert [r.iteration for r in iterative] == list(range(14))
@@ -57,7 +58,7 @@ def test_progress_reports_every_iteration_in_stage_order(small):
     # positions are fixed in stage 1 and after the restart in stage 4, and move in stages 2–3
     assert all(r.position_update_rms_A == 0 for r in iterative[:3])
     assert all(r.position_update_rms_A > 0 for r in iterative[3:11])
-    assert iterative[11].position_update_rms_A > 0  # the HPF restart at C
+    assert iterative[11].position_update_rms_A > 0  # the restart at C from B + HPF shifts
     assert all(r.position_update_rms_A == 0 for r in iterative[12:])
     assert result.completed
     assert set(result.positions_history) == {"stage1", "stage2", "stage3", "stage4"}
@@ -83,9 +84,20 @@ def test_icgd_restarts_from_b_with_hpf_shifts(small, low_frequencies):
         np.testing.assert_allclose(restart, result.shifts["hpf"], atol=1e-12)
     else:
         assert np.abs(restart - result.shifts["hpf"]).max() > 1e-6
-    constrained = sum(result.shifts[k] for k in ("affine", "line", "lpf", "hpf"))
+    total = sum(result.shifts[k] for k in ("affine", "line", "lpf", "hpf", "unconstrained"))
     np.testing.assert_allclose(
-        result.positions_final_A, result.positions_calibrated_A + constrained, atol=1e-9
+        result.positions_final_A, result.positions_calibrated_A + total, atol=1e-9
+    )
+
+
+def test_gd_mode_shifts_add_up(small):
+    sim, dataset = small
+    result = reconstruct(dataset, _config(sim, mode="gd"))
+    assert not any(np.any(result.shifts[k]) for k in ("affine", "line", "lpf", "hpf"))
+    np.testing.assert_allclose(
+        result.positions_final_A,
+        result.positions_calibrated_A + result.shifts["unconstrained"],
+        atol=1e-9,
     )
 
 
