@@ -36,10 +36,10 @@ __all__ = [
     "LowFrequencySource",
     "Mode",
     "PositionsConfig",
-    "Stage2Remainder",
     "Precision",
     "ReconstructionConfig",
     "ScheduleConfig",
+    "Stage2Remainder",
     "check_geometry",
     "example_config",
 ]

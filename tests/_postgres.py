@@ -18,13 +18,14 @@ import os
 import pwd
 import secrets
 import shutil
-import socket
 import subprocess
 import tempfile
 import time
 import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from _serve import free_port
 
 __all__ = [
     "ENV_URL",
@@ -57,12 +58,6 @@ def find_binaries() -> Path | None:
         if (Path(folder) / "initdb").exists() and (Path(folder) / "pg_ctl").exists():
             return Path(folder)
     return None
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _server_user() -> str | None:
@@ -184,7 +179,7 @@ def start_server() -> PostgresServer:
     )
     last_error = ""
     for _ in range(3):  # a free port can be taken between probing and binding
-        port = _free_port()
+        port = free_port()
         server = PostgresServer(
             admin_url=f"postgresql://{user}@127.0.0.1:{port}/postgres",
             base_dir=base,

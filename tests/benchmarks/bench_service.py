@@ -18,9 +18,6 @@ import base64
 import hashlib
 import os
 import shutil
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -30,15 +27,12 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script: find _serve
+from _serve import start_serve
+
 _BLOCK = 64 * 2**20
 _PIECE = 2**20
 _TUS = {"Tus-Resumable": "1.0.0"}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _rss_mb(pid: int) -> float:
@@ -60,35 +54,12 @@ class _RssSampler(threading.Thread):
             self.peak = max(self.peak, _rss_mb(self.pid))
 
 
-def _start(storage: Path, workers: int) -> tuple[subprocess.Popen, str]:
-    port = _free_port()
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "icgd",
-            "serve",
-            "--storage",
-            str(storage),
-            "--port",
-            str(port),
-            "--workers",
-            str(workers),
-            "--log-level",
-            "warning",
-        ],
+def _upload_summary(result: dict) -> str:
+    """One upload's throughput, times and the server's RSS growth, for the report."""
+    return (
+        f"{result['MBps']:.0f} MB/s ({result['seconds']:.2f} s; verified "
+        f"{result['verified_s']:.2f} s), RSS +{result['rss_growth_MB']:.0f} MB"
     )
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                return proc, url
-        except httpx.TransportError:
-            pass
-        if proc.poll() is not None or time.monotonic() > deadline:
-            raise RuntimeError("icgd serve did not start")
-        time.sleep(0.1)
 
 
 def bench_upload(url: str, pid: int, size: int, chunk: int, with_checksum: bool) -> dict:
@@ -265,22 +236,17 @@ def main() -> int:
     if free < 1.5 * size:
         print(f"need {1.5 * size / 1e9:.1f} GB free in {tmp}, have {free / 1e9:.1f}")
         return 2
-    proc, url = _start(tmp / "storage", workers=1)
+    server = start_serve(tmp / "storage", workers=1)
+    url, pid = server.url, server.proc.pid
     try:
-        plain = bench_upload(url, proc.pid, size, chunk, with_checksum=False)
+        plain = bench_upload(url, pid, size, chunk, with_checksum=False)
         print(
             f"upload {size / 2**20:.0f} MiB in {chunk / 2**20:.0f} MiB PATCHes, no checksums: "
-            f"{plain['MBps']:.0f} MB/s ({plain['seconds']:.2f} s; verified "
-            f"{plain['verified_s']:.2f} s), RSS +{plain['rss_growth_MB']:.0f} MB",
+            f"{_upload_summary(plain)}",
             flush=True,
         )
-        checked = bench_upload(url, proc.pid, size, chunk, with_checksum=True)
-        print(
-            f"upload with per-chunk sha256: {checked['MBps']:.0f} MB/s "
-            f"({checked['seconds']:.2f} s; verified {checked['verified_s']:.2f} s), "
-            f"RSS +{checked['rss_growth_MB']:.0f} MB",
-            flush=True,
-        )
+        checked = bench_upload(url, pid, size, chunk, with_checksum=True)
+        print(f"upload with per-chunk sha256: {_upload_summary(checked)}", flush=True)
         status = bench_status(url, tmp, args.clients, args.interval_s, args.duration_s)
         print(
             f"GET /v1/jobs/{{id}}: {args.clients} clients every {args.interval_s} s for "
@@ -289,12 +255,11 @@ def main() -> int:
             f"{status['p99_ms']:.1f} ms, max {status['max_ms']:.1f} ms",
             flush=True,
         )
+    except BaseException:
+        print(f"icgd serve printed:\n{server.output()[-4000:]}", file=sys.stderr)
+        raise
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=90)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        server.stop(timeout_s=90)
         shutil.rmtree(tmp, ignore_errors=True)
     rss = max(plain["rss_growth_MB"], checked["rss_growth_MB"])
     print(

@@ -8,9 +8,9 @@ the same schedule, and prints the RMS position error against the simulation's tr
 import os
 import re
 import subprocess
-import sys
 
 import pytest
+from _serve import icgd_command
 
 _RESIDUALS = re.compile(
     r"^residual_rms_A nominal=(?P<nominal>[0-9.e+-]+) gd=(?P<gd>[0-9.e+-]+) "
@@ -25,7 +25,7 @@ def demo(tmp_path_factory):
     env = {k: v for k, v in os.environ.items() if not k.startswith("ICGD_")}
     env["ICGD_CACHE_DIR"] = str(out / "cache")
     completed = subprocess.run(
-        [sys.executable, "-m", "icgd", "demo", "--quick", "--quiet", "--out", str(out)],
+        icgd_command("demo", "--quick", "--quiet", "--out", str(out)),
         capture_output=True,
         text=True,
         timeout=240,

@@ -9,8 +9,6 @@ import io
 import json
 import os
 import signal
-import socket
-import subprocess
 import sys
 import time
 import zipfile
@@ -22,9 +20,10 @@ import httpx
 import numpy as np
 import pytest
 import zarr
+from _serve import ServeProcess, start_serve
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "service"))
-from _service_testkit import checksum, declare, patch, wait_dataset
+from _service_testkit import checksum, declare, patch, read_events, wait_dataset
 
 pytestmark = pytest.mark.slow
 
@@ -32,58 +31,12 @@ STAGES = ["calibration", "stage1", "stage2", "stage3", "stage4"]
 SCHEDULE = {"A": 20, "B": 80, "C": 110, "final": 20}  # each stage long enough to be seen
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
-def served(tmp_path_factory) -> Iterator[tuple[str, Path, subprocess.Popen]]:
+def served(tmp_path_factory) -> Iterator[ServeProcess]:
     storage = tmp_path_factory.mktemp("e2e") / "storage"
-    port = _free_port()
-    log = (storage.parent / "serve.log").open("w")
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "icgd",
-            "serve",
-            "--storage",
-            str(storage),
-            "--port",
-            str(port),
-            "--workers",
-            "1",
-            "--log-level",
-            "warning",
-        ],
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                break
-        except httpx.TransportError:
-            pass
-        if proc.poll() is not None or time.monotonic() > deadline:
-            raise AssertionError((storage.parent / "serve.log").read_text())
-        time.sleep(0.1)
-    try:
-        yield url, storage, proc
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=60)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-            log.close()
-    assert proc.returncode == 0, (storage.parent / "serve.log").read_text()
+    with start_serve(storage, workers=1) as server:
+        yield server
+    assert server.proc.returncode == 0, server.output()
 
 
 @pytest.fixture(scope="module")
@@ -102,10 +55,9 @@ def simulation(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def dataset(served, simulation) -> dict:
-    url, _, _ = served
     _, path = simulation
     data = path.read_bytes()
-    with httpx.Client(base_url=url, timeout=60) as c:
+    with httpx.Client(base_url=served.url, timeout=60) as c:
         doc = declare(c, {"mos2.h5": data})
         upload_url = doc["files"][0]["upload_url"]
         chunk = len(data) // 4 + 1
@@ -123,32 +75,20 @@ def dataset(served, simulation) -> dict:
     return ready
 
 
-def _config(sim, schedule: dict[str, int]) -> dict:
+def _submit(c: httpx.Client, dataset_id: str, sim, schedule: dict[str, int]) -> dict:
+    """A job on the dataset with the simulation's own config and ``schedule``; its document."""
     config = sim.to_config().model_dump(mode="json")
     config["schedule"] = schedule
     config["line"] = {**config["line"], "pieces_every": 15}
-    return config
-
-
-def _submit(c: httpx.Client, dataset_id: str, config: dict) -> dict:
     r = c.post("/v1/jobs", json={"dataset_id": dataset_id, "config": config})
     assert r.status_code == 201, r.text
     return r.json()
 
 
 def _events(c: httpx.Client, url: str) -> list[dict]:
-    documents, event, data = [], None, []
+    """The status documents of the job's ``progress`` events, until the stream ends."""
     with c.stream("GET", url, timeout=httpx.Timeout(30, read=300)) as r:
-        for line in r.iter_lines():
-            if line.startswith("event:"):
-                event = line[6:].strip()
-            elif line.startswith("data:"):
-                data.append(line[5:].strip())
-            elif line == "" and event:
-                if event == "progress":
-                    documents.append(json.loads("".join(data)))
-                event, data = None, []
-    return documents
+        return [doc for event, doc in read_events(r.iter_lines()) if event == "progress"]
 
 
 def _wait(c: httpx.Client, url: str, predicate, timeout_s: float = 240) -> dict:
@@ -169,10 +109,9 @@ def _rms_after_translation(positions: np.ndarray, truth: np.ndarray) -> float:
 
 
 def test_upload_submit_follow_and_read_results(served, simulation, dataset):
-    url, _, _ = served
     sim, _ = simulation
-    with httpx.Client(base_url=url, timeout=60) as c:
-        job = _submit(c, dataset["id"], _config(sim, SCHEDULE))
+    with httpx.Client(base_url=served.url, timeout=60) as c:
+        job = _submit(c, dataset["id"], sim, SCHEDULE)
         documents = _events(c, job["links"]["events"])
         final = c.get(job["links"]["self"]).json()
         assert final["status"] == "succeeded", final["error"]
@@ -213,11 +152,10 @@ def test_upload_submit_follow_and_read_results(served, simulation, dataset):
 
 
 def test_cancel_a_running_job_keeps_partial_results(served, simulation, dataset):
-    url, _, _ = served
     sim, _ = simulation
     long = {"A": 5, "B": 5000, "C": 5100, "final": 5}
-    with httpx.Client(base_url=url, timeout=60) as c:
-        job = _submit(c, dataset["id"], _config(sim, long))
+    with httpx.Client(base_url=served.url, timeout=60) as c:
+        job = _submit(c, dataset["id"], sim, long)
         _wait(c, job["links"]["self"], lambda d: d["stage"] == "stage2")
         r = c.post(job["links"]["cancel"])
         assert r.status_code == 202
@@ -246,18 +184,17 @@ def _child_pids(parent: int) -> list[int]:
 
 
 def test_killed_job_process_resumes_from_its_checkpoint(served, simulation, dataset):
-    url, storage, proc = served
     sim, _ = simulation
     schedule = {"A": 5, "B": 160, "C": 170, "final": 5}
-    with httpx.Client(base_url=url, timeout=60) as c:
-        job = _submit(c, dataset["id"], _config(sim, schedule))
-        checkpoint = storage / "jobs" / job["id"] / "checkpoint" / "state.json"
+    with httpx.Client(base_url=served.url, timeout=60) as c:
+        job = _submit(c, dataset["id"], sim, schedule)
+        checkpoint = served.storage / "jobs" / job["id"] / "checkpoint" / "state.json"
         # past the first checkpoint (every 50 iterations), still in stage 2
         doc = _wait(
             c, job["links"]["self"], lambda d: d["stage"] == "stage2" and checkpoint.exists()
         )
         assert (doc["status"], doc["attempt"]) == ("running", 1)
-        children = _child_pids(proc.pid)
+        children = _child_pids(served.proc.pid)
         assert len(children) == 1
         killed_at = datetime.now(UTC)
         os.kill(children[0], signal.SIGKILL)  # kill -9, or the kernel's OOM killer
@@ -273,7 +210,7 @@ def test_killed_job_process_resumes_from_its_checkpoint(served, simulation, data
         assert doc["status"] == "succeeded", doc["error"]
         assert doc["attempt"] == 2  # the job table counts the lost attempt
 
-    logs = storage / "jobs" / job["id"] / "logs"
+    logs = served.storage / "jobs" / job["id"] / "logs"
     assert "resuming from the checkpoint at iteration" not in (logs / "attempt-1.log").read_text()
     assert (
         f"resuming from the checkpoint at iteration {saved_at}"

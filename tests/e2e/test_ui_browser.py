@@ -28,7 +28,8 @@ _CLIENT_TESTS = str(Path(__file__).resolve().parents[1] / "client")
 if _CLIENT_TESTS not in sys.path:
     sys.path.insert(0, _CLIENT_TESTS)
 
-from _client_testkit import client_options, job_config, simulated_h5, start_server  # noqa: E402
+from _client_testkit import client_options, job_config, simulated_h5  # noqa: E402
+from _serve import start_serve  # noqa: E402
 
 from icgd.client import Client  # noqa: E402
 
@@ -154,11 +155,8 @@ def browser(tmp_path):
 
 @pytest.fixture
 def server(tmp_path):
-    running = start_server(tmp_path / "storage")
-    try:
+    with start_serve(tmp_path / "storage") as running:
         yield running
-    finally:
-        running.stop()
 
 
 async def _watch_job_page(port: int, url: str, job_id: str, shot: Path) -> dict:

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import base64
 import hashlib
+import json
 import socket
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -146,6 +147,22 @@ def wait_dataset(client: httpx.Client, dataset_id: str, timeout_s: float = 30.0)
             return doc
         assert time.monotonic() < deadline, f"dataset still {doc['status']}"
         time.sleep(0.05)
+
+
+
+def read_events(lines: Iterable[str]) -> list[tuple[str, Any]]:
+    """The Server-Sent Events in the lines of a ``text/event-stream`` body: (event name, its
+    JSON data), in order."""
+    events, event, data = [], None, []
+    for line in lines:
+        if line.startswith("event:"):
+            event = line[6:].strip()
+        elif line.startswith("data:"):
+            data.append(line[5:].strip())
+        elif line == "" and event:
+            events.append((event, json.loads("".join(data))))
+            event, data = None, []
+    return events
 
 
 # -- datasets ------------------------------------------------------------------------------

@@ -4,9 +4,10 @@ to another user, and the open mode only on loopback."""
 from __future__ import annotations
 
 import subprocess
-import sys
+from pathlib import Path
 
 import pytest
+from _serve import icgd_command
 from _service_testkit import TUS, declare, live_server, patch, ready_dataset, run_as_worker, submit
 
 from service.app import OpenModeRefused, create_app
@@ -97,25 +98,20 @@ def test_loopback_addresses():
     assert not any(is_loopback(h) for h in ("0.0.0.0", "::", "10.0.0.1", "example", ""))
 
 
+def _token_create(storage: Path, user: str) -> subprocess.CompletedProcess[str]:
+    """``icgd token create --user USER --storage STORAGE`` in a subprocess."""
+    return subprocess.run(
+        icgd_command("token", "create", "--user", user, "--storage", str(storage)),
+        capture_output=True,
+        text=True,
+    )
+
+
 def test_token_cli_prints_a_working_token(tmp_path):
     storage = tmp_path / "storage"
     with live_server(storage, tokens={}) as server:
-        out = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "icgd",
-                "token",
-                "create",
-                "--user",
-                "dave",
-                "--storage",
-                str(storage),
-            ],
-            capture_output=True,
-            text=True,
-            check=True,
-        )
+        out = _token_create(storage, "dave")
+        assert out.returncode == 0, out.stderr
         token = out.stdout.strip()
         assert token
         assert "\n" not in token
@@ -123,20 +119,6 @@ def test_token_cli_prints_a_working_token(tmp_path):
         with server.client(token) as c:
             assert c.get("/v1/jobs").status_code == 200
         assert server.store.user_for_token(token) == "dave"
-    bad = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "icgd",
-            "token",
-            "create",
-            "--user",
-            "a b",
-            "--storage",
-            str(storage),
-        ],
-        capture_output=True,
-        text=True,
-    )
+    bad = _token_create(storage, "a b")
     assert bad.returncode == 2
     assert "--user" in bad.stderr

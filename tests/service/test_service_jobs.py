@@ -15,6 +15,7 @@ from _service_testkit import (
     example_config,
     h5_bytes,
     live_server,
+    read_events,
     ready_dataset,
     submit,
     upload,
@@ -169,19 +170,6 @@ def test_cancel_and_delete(live, dataset):
         assert "succeeded" in r.json()["detail"]
 
 
-def _read_events(response) -> list[tuple[str, dict]]:
-    events, event, data = [], None, []
-    for line in response.iter_lines():
-        if line.startswith("event:"):
-            event = line[6:].strip()
-        elif line.startswith("data:"):
-            data.append(line[5:].strip())
-        elif line == "" and event:
-            events.append((event, json.loads("".join(data))))
-            event, data = None, []
-    return events
-
-
 def test_events_stream_progress_until_terminal(tmp_path):
     stages = [StageSpec("stage1", "stage 1", 3), StageSpec("stage2", "stage 2", 3)]
     with live_server(tmp_path / "s", events_poll_s=0.03) as live, live.client() as c:
@@ -206,7 +194,7 @@ def test_events_stream_progress_until_terminal(tmp_path):
         with c.stream("GET", job["links"]["events"]) as r:
             assert r.status_code == 200
             assert r.headers["content-type"].startswith("text/event-stream")
-            events = _read_events(r)
+            events = read_events(r.iter_lines())
         t.join()
     kinds = [k for k, _ in events]
     assert kinds[-1] == "end"
