@@ -1,11 +1,12 @@
 """The iCGD workflow (paper Fig. 7): calibration, then four stages of ePIE with position updates.
 
 Stage 0: geometric calibration (optional). Stage 1, iterations ``[0, A)``: ePIE, positions fixed.
-Stage 2, ``[A, B)``: ePIE + GD shifts, constrained by the affine, line and LPF constraints, object
-deformed by the affine + LPF part (the unclaimed rest moves positions as plain GD unless
-``positions.stage2_remainder`` is ``discard``). Stage 3, ``[B, C)``: ePIE + plain GD; at C the HPF constraint
-acts on ``positions_C − positions_B``. Stage 4: restore the state saved at B, move positions by
-the HPF shifts, refine object and probe for ``final`` iterations. Modes ``gd`` (stages 2–3 plain
+Stage 2, ``[A, B)``: ePIE + GD shifts, constrained by the affine, line and LPF constraints, the
+object deformed by the affine + LPF part; the unclaimed rest moves positions as plain GD unless
+``positions.stage2_remainder`` is ``discard``. Stage 3, ``[B, C)``: ePIE + plain GD; at C the HPF
+constraint acts on ``D = positions_C − positions_B``. Stage 4: restore the state saved at B, move
+positions by the HPF shifts (plus D's frequencies below k_l when ``hpf.low_frequencies`` is
+``stage3``), refine object and probe for ``final`` iterations. Modes ``gd`` (stages 2–3 plain
 GD, no restore) and ``none`` (positions fixed) run the same schedule for comparison.
 
 The workflow reports through one callback and never prints; all state lives in a
