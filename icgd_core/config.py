@@ -226,8 +226,9 @@ class Stage2Remainder(StrEnum):
     DISCARD = "discard"
     """Positions move by the affine, line and LPF components only (the paper's stage 2)."""
     APPLY = "apply"
-    """That part also moves the positions, as plain GD (the object is not deformed by it), so
-    scan noise is corrected while the constrained classes converge instead of biasing them."""
+    """That part (and what a weight below 1 leaves of a fitted class) also moves the positions,
+    as plain GD without deforming the object: scan noise is corrected while the constrained
+    classes converge instead of biasing them, and no class moves slower than plain GD."""
 
 
 class PositionsConfig(_Strict):

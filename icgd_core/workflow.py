@@ -172,19 +172,24 @@ class _Run:
         positions = self.state.positions_A
         centre = positions.mean(axis=0)
         residual = d
+        # What a weight below 1 leaves of a fitted class, for the remainder to carry.
+        left = np.zeros_like(d)
         d_aff = np.zeros_like(d)
         d_line = np.zeros_like(d)
         d_lpf = np.zeros_like(d)
         if cfg.affine.enabled:
             fit = affine_component(residual, positions, centre, cfg.affine.weight)
             d_aff = fit.shift_A
-            residual = residual - affine_field(positions, centre, fit.matrix)
+            unweighted = affine_field(positions, centre, fit.matrix)
+            left += max(0.0, 1.0 - cfg.affine.weight) * unweighted
+            residual = residual - unweighted
         if cfg.line.enabled:
             pieces = 1 + stage_iteration // cfg.line.pieces_every
             max_pieces = cfg.line.max_pieces or max(1, self.scan_shape[1] // 2)
             pieces = min(pieces, max_pieces)
             unweighted = line_component(residual, self.scan_shape, pieces, 1.0)
             d_line = cfg.line.weight * unweighted
+            left += max(0.0, 1.0 - cfg.line.weight) * unweighted
             residual = residual - unweighted
         if cfg.lpf.enabled:
             d_lpf = lpf_component(
@@ -193,7 +198,8 @@ class _Run:
             residual = residual - d_lpf
         remainder_policy = cfg.positions.stage2_remainder
         if remainder_policy is Stage2Remainder.APPLY:
-            d_rest = residual
+            # Every part of the GD step moves at least as far as plain GD would move it.
+            d_rest = residual + left
         elif remainder_policy is Stage2Remainder.DISCARD:
             d_rest = np.zeros_like(d)
         else:
