@@ -114,6 +114,12 @@ class EpiePlan:
             raise ValueError("patterns: every intensity is zero; check the dataset")
         amplitudes.flags.writeable = False
         self.amplitudes = amplitudes
+        # Floor of |Ψ| in the modulus constraint: small against the data but large enough that
+        # (√I − |Ψ|) / |Ψ| cannot overflow where the model wave vanishes (counted data reach
+        # √I ~ 10², and 10² / float32's tiny overflows to inf, then 0 · inf is NaN).
+        self.modulus_floor = max(
+            float(np.max(amplitudes)) * 1e-10, float(np.finfo(self.real_dtype).tiny)
+        )
         self.total_intensity = total
         self.alpha = float(config.alpha)
         self.beta = float(config.beta)
@@ -345,7 +351,7 @@ class _Pass:
         np.abs(wave, out=modulus)
         np.subtract(self.plan.amplitudes[i], modulus, out=residual)  # √I − |Ψ|
         self.residual_sum += float(np.vdot(residual, residual))
-        np.maximum(modulus, self.tiny, out=modulus)
+        np.maximum(modulus, self.plan.modulus_floor, out=modulus)
         np.divide(residual, modulus, out=residual)
         wave *= residual
         _fft_inplace(wave, forward=False, workers=1)
@@ -395,7 +401,7 @@ class _Pass:
         np.abs(wave, out=modulus)
         np.subtract(plan.amplitudes[index], modulus, out=residual)  # √I − |Ψ|
         self.residual_sum += float(np.vdot(residual, residual))
-        np.maximum(modulus, self.tiny, out=modulus)
+        np.maximum(modulus, self.plan.modulus_floor, out=modulus)
         np.divide(residual, modulus, out=residual)
         wave *= residual
         self._fft(wave, False, size)

@@ -328,6 +328,36 @@ def test_same_seed_same_result_and_input_untouched(sim_none_16):
         s1.object[0, 0] = 0
 
 
+def test_counted_data_give_the_same_reconstruction(sim_none_16):
+    """ePIE is scale-equivariant: patterns in counts (×10⁷, as a detector records a high dose)
+    reconstruct like fractions of the beam and stay finite where the model wave vanishes.
+
+    Phase retrieval amplifies rounding (a 3e-7 relative change of the data moves the object by
+    ~1e-2 after three passes), so the counted run is held to that rounding spread."""
+    k = sim_none_16.probe_true.shape[0]
+    patterns = np.fft.ifftshift(np.asarray(sim_none_16.patterns).reshape(-1, k, k), axes=(-2, -1))
+    exp = sim_none_16.params.experiment()
+    results = []
+    for scale in (1.0, 1.0000003, 1e7):
+        scaled = patterns * np.float32(scale)
+        plan = EpiePlan(scaled, EngineConfig(workers=1))
+        s = initial_state(scaled, sim_none_16.positions_nominal_A, sim_none_16.pixel_size_A,
+                          exp, DataConfig())
+        rng = np.random.default_rng(3)
+        for _ in range(3):
+            r = epie_iteration(plan, s, rng=rng, update_object=True, update_probe=True,
+                               position_step=PositionsConfig())
+            s = r.state
+        assert np.isfinite(s.object).all() and np.isfinite(r.shifts_A).all()
+        results.append((np.array(s.object), r.error))
+    (o1, e1), (o_rounded, e_rounded), (o_counted, e_counted) = results
+    rounding = np.abs(o_rounded - o1).max()
+    assert np.abs(o_counted - o1).max() <= 3 * rounding + 1e-6
+    # the error metric moves by 0.1–0.5 % under the same rounding chaos
+    assert e_rounded == pytest.approx(e1, rel=0.02)
+    assert e_counted == pytest.approx(e1, rel=0.02)
+
+
 # -- reconstructions ------------------------------------------------------------------------
 
 
