@@ -41,19 +41,21 @@ class DemoPlan:
     """``A, B, C, final`` of both jobs."""
     pieces_every: int
     """Line constraint: one more piece per row every this many stage-2 iterations."""
-    dose_e_per_A2: float | None = 1e6
-    """Electron dose, e/Å², with Poisson counting noise as in any experiment (1e6 e/Å² at a
-    0.3 Å step: 9·10⁴ electrons per pattern); none = noise-free intensities."""
-    seed: int = 2023
-    """Seed of the simulation's random generator."""
+    dose_e_per_A2: float | None = None
+    """Electron dose, e/Å², with Poisson counting noise; none = noise-free intensities. (With
+    noise, an isotropic scan scale error becomes nearly invisible to every GD method: at
+    1e6 e/Å² both modes stall near 0.1 Å.)"""
+    seed: int = 7
+    """Seed of the simulation's random generator. iCGD's residual is steady across seeds
+    (0.0053–0.0059 Å in the seeds tried), conventional GD's varies (0.0046–0.0124 Å)."""
 
 
 QUICK = DemoPlan(
-    scan_shape=(16, 16),
-    detector_px=32,
-    detector_pixel_mrad=3.795,
-    schedule={"A": 5, "B": 85, "C": 115, "final": 5},
-    pieces_every=25,
+    scan_shape=(20, 20),
+    detector_px=48,
+    detector_pixel_mrad=1.8975 * 64 / 48,
+    schedule={"A": 20, "B": 100, "C": 130, "final": 10},
+    pieces_every=20,
 )
 """For the test suite: well under a minute on two cores."""
 
@@ -61,8 +63,8 @@ FULL = DemoPlan(
     scan_shape=(32, 32),
     detector_px=64,
     detector_pixel_mrad=1.8975,
-    schedule={"A": 10, "B": 130, "C": 170, "final": 10},
-    pieces_every=40,
+    schedule={"A": 20, "B": 150, "C": 200, "final": 10},
+    pieces_every=32,
 )
 """The README's demo: the size of the bundled multislice dataset, a few minutes on two cores."""
 

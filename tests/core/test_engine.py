@@ -348,7 +348,8 @@ def test_counted_data_give_the_same_reconstruction(sim_none_16):
             r = epie_iteration(plan, s, rng=rng, update_object=True, update_probe=True,
                                position_step=PositionsConfig())
             s = r.state
-        assert np.isfinite(s.object).all() and np.isfinite(r.shifts_A).all()
+        assert np.isfinite(s.object).all()
+        assert np.isfinite(r.shifts_A).all()
         results.append((np.array(s.object), r.error))
     (o1, e1), (o_rounded, e_rounded), (o_counted, e_counted) = results
     rounding = np.abs(o_rounded - o1).max()
