@@ -10,10 +10,11 @@
 - ``sim_mixture_24_dose``: the same positions with Poisson noise at 1e5 e/Å² (9000 e/position).
 - ``dataset_none_16``, ``dataset_mixture_24``: those simulations written to HDF5 and loaded with
   :func:`icgd_core.io.load_dataset` (ifftshifted patterns, raster and true positions).
-- ``shared_mixture_path``: the independent multislice dataset in /work/shared/data (skips when
+- ``shared_mixture_path``: the independent multislice dataset in ../shared/data (skips when
   it is absent).
 """
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,8 @@ from icgd_core.config import DataConfig
 from icgd_core.io import load_dataset, write_simulation_h5
 from icgd_core.simulate import ErrorCase, SimulationParams, simulate
 
-SHARED_DATA = Path("/work/shared/data")
+# shared/ lies beside the checkout (for developers and CI alike)
+SHARED_DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
 
 
 @pytest.fixture(scope="session")
@@ -91,5 +93,7 @@ def dataset_mixture_24(sim_mixture_24, tmp_path_factory):
 def shared_mixture_path():
     path = SHARED_DATA / "mos2_df0A_32x32_h_mixture.h5"
     if not path.exists():
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"{path} is missing: CI lays shared/ beside the checkout")
         pytest.skip(f"{path} is not available")
     return path
