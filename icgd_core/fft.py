@@ -4,6 +4,8 @@ Orthonormal scaling keeps Parseval exact (``Σ|ψ|² = Σ|Ψ|²``), so a probe n
 carries the same number of electrons as its diffraction pattern.
 """
 
+import os
+
 import numpy as np
 import scipy.fft
 
@@ -12,8 +14,6 @@ __all__ = ["default_workers", "fft2", "fftfreq_grid", "ifft2"]
 
 def default_workers() -> int:
     """Threads for batched FFTs: every core this process may use."""
-    import os
-
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
 
 
