@@ -18,7 +18,6 @@ from worker.store import Dataset, DatasetStatus, JobStore
 __all__ = ["data_config_of", "finalize_dataset", "probe_dataset", "sha256_file"]
 
 _HASH_BLOCK = 8 * 2**20
-_SCAN_BLOCK = 64 * 2**20
 _log = logging.getLogger("icgd.service")
 
 
@@ -65,46 +64,10 @@ def _jsonable(value: Any) -> Any:
     return str(value)
 
 
-def _check_values(path: str, data) -> None:
-    """Read every frame once, in bounded blocks, and raise ``DatasetError`` for NaN/Inf values
-    or a dataset that is zero throughout (what the probe, which reads no frames, cannot see)."""
-    import numpy as np
-
-    from icgd_core.io import DatasetError
-    from icgd_core.io.probe_file import open_source
-
-    with open_source(path, data) as src:
-        ky, kx = src.frame_shape
-        step = max(1, _SCAN_BLOCK // (ky * kx * src.dtype.itemsize))
-        floating = src.dtype.kind == "f"
-        signal = False
-        for start in range(0, src.n_frames, step):
-            frames = src.read_frames(start, min(src.n_frames, start + step))
-            if floating:
-                bad = ~np.isfinite(frames).all(axis=(1, 2))
-                if bad.any():
-                    first = start + int(np.argmax(bad))
-                    raise DatasetError(
-                        f"{src.location}: non-finite values (NaN or Inf) in {int(bad.sum())} "
-                        f"frames of {start}–{start + len(frames) - 1}, the first is frame "
-                        f"{first}; replace them (e.g. by 0 for dead pixels) and upload again",
-                        path=src.path,
-                        dataset=src.dataset_path,
-                    )
-            signal = signal or bool(np.any(frames))
-        if not signal:
-            raise DatasetError(
-                f"{src.location}: every frame is zero; the dataset holds no signal. Check "
-                "data.dataset_path (it may name a mask or dark frame) and the detector settings",
-                path=src.path,
-                dataset=src.dataset_path,
-            )
-
-
 def probe_dataset(dataset: Dataset) -> tuple[dict[str, Any] | None, str | None]:
     """Probe the dataset's first file and scan its values: ``(info, None)`` or
     ``(None, reason)``."""
-    from icgd_core.io import DatasetError, probe_file
+    from icgd_core.io import DatasetError, check_values, probe_file
 
     if not dataset.files:
         return None, "the dataset has no files"
@@ -112,7 +75,7 @@ def probe_dataset(dataset: Dataset) -> tuple[dict[str, Any] | None, str | None]:
     try:
         data = data_config_of(dataset.metadata)
         info = probe_file(path, data)
-        _check_values(path, data)
+        check_values(path, data)
     except DatasetError as exc:  # name the file as the user knows it, not the server path
         return None, str(exc).replace(str(path), dataset.files[0]["name"])
     except (OSError, ValueError) as exc:

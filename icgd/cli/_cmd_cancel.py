@@ -2,7 +2,7 @@
 
 import argparse
 
-from icgd.client._cli import connect, connection_parent, emit, guarded
+from icgd.cli._client_commands import connect, connection_parent, emit, guarded
 
 __all__ = ["register"]
 

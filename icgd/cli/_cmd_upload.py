@@ -3,7 +3,7 @@
 import argparse
 import json
 
-from icgd.client._cli import connect, connection_parent, emit, existing_files, guarded
+from icgd.cli._client_commands import connect, connection_parent, emit, existing_files, guarded
 
 __all__ = ["register"]
 

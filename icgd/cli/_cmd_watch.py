@@ -4,7 +4,7 @@ import argparse
 import json
 import sys
 
-from icgd.client._cli import connect, connection_parent, emit, format_status, guarded
+from icgd.cli._client_commands import connect, connection_parent, emit, format_status, guarded
 
 __all__ = ["register"]
 

@@ -6,7 +6,7 @@ byte offset, and the fix.
 
 from icgd_core.io.errors import DatasetError
 from icgd_core.io.hdf5 import write_simulation_h5
-from icgd_core.io.load import Dataset, dataset_from_simulation, load_dataset
+from icgd_core.io.load import Dataset, check_values, dataset_from_simulation, load_dataset
 from icgd_core.io.positions import raster_positions, rotation_matrix, scan_indices
 from icgd_core.io.probe_file import DatasetInfo, detect_format, probe_file
 
@@ -14,6 +14,7 @@ __all__ = [
     "Dataset",
     "DatasetError",
     "DatasetInfo",
+    "check_values",
     "dataset_from_simulation",
     "detect_format",
     "load_dataset",

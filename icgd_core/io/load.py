@@ -30,7 +30,7 @@ from icgd_core.physics import real_space_pixel_A
 if TYPE_CHECKING:
     from icgd_core.simulate import Simulation
 
-__all__ = ["Dataset", "dataset_from_simulation", "load_dataset"]
+__all__ = ["Dataset", "check_values", "dataset_from_simulation", "load_dataset"]
 
 _CHUNK_BYTES = 64 << 20
 # An all-zero pattern is implausible when patterns hold this many counts on average
@@ -100,6 +100,67 @@ def _check_memory(src: FrameSource, plan: ScanPlan) -> None:
         )
 
 
+class _ValueTally:
+    """NaN/Inf and empty-pattern bookkeeping over blocks of patterns, then one verdict.
+
+    ``where(m)`` names pattern ``m`` for messages (a scan index, or a file frame); non-finite
+    values are zeroed in the block handed back, so the caller can store it.
+    """
+
+    def __init__(self, src: FrameSource, n: int, where, fix_nonfinite: str):
+        self.src, self.n, self.where, self.fix_nonfinite = src, n, where, fix_nonfinite
+        self.may_be_nonfinite = src.dtype.kind == "f"  # integer counts cannot hold NaN
+        self.bad_values = self.bad_patterns = self.zero_patterns = 0
+        self.first_bad = self.first_zero = -1
+        self.total = 0.0
+
+    def add(self, frames: np.ndarray, first: int) -> np.ndarray:
+        if self.may_be_nonfinite:
+            finite = np.isfinite(frames)
+            if not finite.all():
+                per_pattern = (~finite).sum(axis=(1, 2))
+                self.bad_values += int(per_pattern.sum())
+                self.bad_patterns += int(np.count_nonzero(per_pattern))
+                if self.first_bad < 0:
+                    self.first_bad = first + int(np.argmax(per_pattern > 0))
+                frames = np.where(finite, frames, 0)
+        self.total += float(frames.sum(dtype=np.float64))
+        zeros = ~np.any(frames != 0, axis=(1, 2))
+        if zeros.any():
+            self.zero_patterns += int(zeros.sum())
+            if self.first_zero < 0:
+                self.first_zero = first + int(np.argmax(zeros))
+        return frames
+
+    def finish(self) -> None:
+        src, n = self.src, self.n
+        if self.bad_values:
+            raise DatasetError(
+                f"{src.location}: {self.bad_values} non-finite values (NaN or Inf) in "
+                f"{self.bad_patterns} of {n} patterns; the first is {self.where(self.first_bad)}. "
+                f"Replace them (e.g. by 0 for dead pixels) {self.fix_nonfinite}",
+                path=src.path,
+                dataset=src.dataset_path,
+            )
+        if self.zero_patterns == n:
+            raise DatasetError(
+                f"{src.location}: every pattern is zero; the dataset holds no signal. Check "
+                "data.dataset_path (it may name a mask or dark frame) and the detector settings",
+                path=src.path,
+                dataset=src.dataset_path,
+            )
+        mean = self.total / max(1, n - self.zero_patterns)
+        if self.zero_patterns and mean >= _ZERO_PATTERN_MIN_MEAN:
+            raise DatasetError(
+                f"{src.location}: {self.zero_patterns} of {n} patterns are entirely zero (the "
+                f"first is {self.where(self.first_zero)}) while the others hold {mean:.4g} counts "
+                "on average; this usually means skipped trigger frames (set data.frame_offset) "
+                "or fly-back columns (set data.flyback_columns)",
+                path=src.path,
+                dataset=src.dataset_path,
+            )
+
+
 def _read_patterns(src: FrameSource, plan: ScanPlan) -> np.ndarray:
     ny, nx_rec = plan.recorded_scan_shape
     nx = nx_rec - plan.flyback_columns
@@ -109,67 +170,37 @@ def _read_patterns(src: FrameSource, plan: ScanPlan) -> np.ndarray:
     out = np.empty((ny * nx, *k), dtype=REAL)
     row_bytes = nx_rec * src.frame_shape[0] * src.frame_shape[1] * max(src.dtype.itemsize, 4)
     rows_per_chunk = max(1, _CHUNK_BYTES // row_bytes)
-    check_finite = src.dtype.kind == "f"
-    bad_values = bad_patterns = 0
-    first_bad = first_zero = -1
-    zero_patterns = 0
-    total = 0.0
+
+    def where(m: int) -> str:
+        iy, ix = divmod(m, nx)
+        return f"file frame {plan.frame_offset + iy * nx_rec + ix} (scan iy={iy}, ix={ix})"
+
+    tally = _ValueTally(src, ny * nx, where, "before loading")
     for r0 in range(0, ny, rows_per_chunk):
         r1 = min(ny, r0 + rows_per_chunk)
         start = plan.frame_offset + r0 * nx_rec
         raw = src.read_frames(start, start + (r1 - r0) * nx_rec)
         raw = raw.reshape(r1 - r0, nx_rec, *src.frame_shape)[:, :nx]
         raw = raw.reshape(-1, *src.frame_shape)[:, y0 : y0 + cy, x0 : x0 + cx]
-        frames = _bin(raw.astype(REAL), plan.detector_bin)
-        if check_finite:
-            finite = np.isfinite(frames)
-            if not finite.all():
-                per_pattern = (~finite).sum(axis=(1, 2))
-                bad_values += int(per_pattern.sum())
-                bad_patterns += int(np.count_nonzero(per_pattern))
-                if first_bad < 0:
-                    first_bad = r0 * nx + int(np.argmax(per_pattern > 0))
-                frames = np.where(finite, frames, 0)
-        sums = frames.sum(axis=(1, 2), dtype=np.float64)
-        total += float(sums.sum())
-        zeros = ~np.any(frames != 0, axis=(1, 2))
-        if zeros.any():
-            zero_patterns += int(zeros.sum())
-            if first_zero < 0:
-                first_zero = r0 * nx + int(np.argmax(zeros))
+        frames = tally.add(_bin(raw.astype(REAL), plan.detector_bin), r0 * nx)
         out[r0 * nx : r1 * nx] = np.fft.ifftshift(frames, axes=(-2, -1))
-
-    def where(m: int) -> str:
-        iy, ix = divmod(m, nx)
-        return f"file frame {plan.frame_offset + iy * nx_rec + ix} (scan iy={iy}, ix={ix})"
-
-    if bad_values:
-        raise DatasetError(
-            f"{src.location}: {bad_values} non-finite values (NaN or Inf) in {bad_patterns} of "
-            f"{ny * nx} patterns; the first is {where(first_bad)}. Replace them (e.g. by 0 for "
-            "dead pixels) before loading",
-            path=src.path,
-            dataset=src.dataset_path,
-        )
-    n = ny * nx
-    if zero_patterns == n:
-        raise DatasetError(
-            f"{src.location}: every pattern is zero; the dataset holds no signal. Check "
-            "data.dataset_path (it may name a mask or dark frame) and the detector settings",
-            path=src.path,
-            dataset=src.dataset_path,
-        )
-    mean = total / max(1, n - zero_patterns)
-    if zero_patterns and mean >= _ZERO_PATTERN_MIN_MEAN:
-        raise DatasetError(
-            f"{src.location}: {zero_patterns} of {n} patterns are entirely zero (the first is "
-            f"{where(first_zero)}) while the others hold {mean:.4g} counts on average; this "
-            "usually means skipped trigger frames (set data.frame_offset) or fly-back columns "
-            "(set data.flyback_columns)",
-            path=src.path,
-            dataset=src.dataset_path,
-        )
+    tally.finish()
     return out
+
+
+def check_values(path: str | Path, data: DataConfig) -> None:
+    """Read every frame of ``path`` once, in bounded blocks, keeping none, and raise
+    :class:`DatasetError` for what :func:`load_dataset` would refuse in the values: NaN/Inf,
+    a dataset that is zero throughout, empty patterns among full ones. For checking an upload
+    without the memory a load takes (and without a scan shape: frames are counted as stored).
+    """
+    with open_source(path, data) as src:
+        n = src.n_frames
+        step = max(1, _CHUNK_BYTES // (src.frame_shape[0] * src.frame_shape[1] * 4))
+        tally = _ValueTally(src, n, lambda m: f"file frame {m}", "and upload again")
+        for start in range(0, n, step):
+            tally.add(src.read_frames(start, min(n, start + step)).astype(REAL), start)
+        tally.finish()
 
 
 def _positions(

@@ -11,6 +11,7 @@ import icgd_core.io.load as load_module
 from icgd_core.config import DataConfig, DataFormat, ExperimentConfig
 from icgd_core.io import (
     DatasetError,
+    check_values,
     dataset_from_simulation,
     detect_format,
     load_dataset,
@@ -394,6 +395,26 @@ def test_nan_inf_and_empty_patterns(counts, tmp_path):
     assert "frame_offset" in message
     np.save(path, np.zeros_like(cube))
     assert "every pattern is zero" in _error(path)
+
+
+def test_check_values_streams_a_frame_stack_without_a_scan_shape(counts, tmp_path):
+    """The upload check: the loader's value rules, frames counted as stored, none kept."""
+    k = counts.patterns.shape[-1]
+    stack = np.array(counts.patterns).reshape(-1, k, k)  # 3D: no scan shape known
+    path = tmp_path / "stack.npy"
+    np.save(path, stack)
+    check_values(path, DataConfig())  # clean: no error
+    stack[37, 10, 10] = np.nan
+    np.save(path, stack)
+    with pytest.raises(DatasetError, match=r"1 non-finite values .* the first is file frame 37"):
+        check_values(path, DataConfig())
+    stack[37] = 0.0
+    np.save(path, stack)
+    with pytest.raises(DatasetError, match=r"1 of 256 patterns are entirely zero"):
+        check_values(path, DataConfig())
+    np.save(path, np.zeros_like(stack))
+    with pytest.raises(DatasetError, match="every pattern is zero"):
+        check_values(path, DataConfig())
 
 
 def test_an_empty_pattern_is_kept_at_very_low_dose(make_simulation, tmp_path):

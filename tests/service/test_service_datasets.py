@@ -29,7 +29,7 @@ def test_valid_hdf5_becomes_ready_with_its_shape(live, tmp_path):
         ("wrong_rank", "rank 2"),
         ("nan", "non-finite"),
         ("scan_mismatch", "needs 16 frames"),
-        ("all_zero", "every frame is zero"),
+        ("all_zero", "every pattern is zero"),
     ],
 )
 def test_bad_files_become_invalid_with_the_reason(live, tmp_path, case, expected):

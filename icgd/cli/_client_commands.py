@@ -12,6 +12,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from icgd.cli import EXIT_FAILED, EXIT_SERVER, EXIT_UNREACHABLE, EXIT_USAGE
 from icgd.client._client import Client
 from icgd.client._http import DEFAULT_URL
 from icgd.client.errors import (
@@ -25,7 +26,6 @@ from icgd.client.errors import (
 
 __all__ = ["connect", "connection_parent", "emit", "existing_files", "format_status", "guarded"]
 
-_EXIT_OK, _EXIT_FAILED, _EXIT_USAGE, _EXIT_SERVER, _EXIT_UNREACHABLE = 0, 1, 2, 3, 4
 
 
 def connection_parent() -> argparse.ArgumentParser:
@@ -79,22 +79,22 @@ def guarded(run: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Name
             if getattr(args, "json", False):
                 emit(args, exc.document, "")
             print(f"icgd: {exc}", file=sys.stderr)
-            return _EXIT_FAILED
+            return EXIT_FAILED
         except (ValidationFailed, DatasetInvalid) as exc:
             print(f"icgd: error: {exc}", file=sys.stderr)
-            return _EXIT_USAGE
+            return EXIT_USAGE
         except ApiError as exc:
             print(f"icgd: error: server answered {exc}", file=sys.stderr)
-            return _EXIT_SERVER
+            return EXIT_SERVER
         except ServerUnreachable as exc:
             print(f"icgd: error: {exc}", file=sys.stderr)
-            return _EXIT_UNREACHABLE
+            return EXIT_UNREACHABLE
         except (IcgdError, TimeoutError) as exc:
             print(f"icgd: error: {exc}", file=sys.stderr)
-            return _EXIT_FAILED
+            return EXIT_FAILED
         except ValueError as exc:
             print(f"icgd: error: {exc}", file=sys.stderr)
-            return _EXIT_USAGE
+            return EXIT_USAGE
 
     return wrapper
 
