@@ -2,6 +2,10 @@
 shared multislice MoS2 datasets, with long schedules.
 
     python tests/benchmarks/bench_accuracy.py [--scan 32] [--A 50 --B 650 --C 800 --final 50]
+        [--dose 1e6]
+
+``--dose`` adds Poisson-noise rows (``none`` and ``mixture`` at that dose, e/Å²) to the
+noise-free ones.
 
 Prints one row per (case, mode): nominal RMS error, residual RMS error (both after removing the
 mean translation, Å), iterations and seconds; the last line is
@@ -9,6 +13,7 @@ mean translation, Å), iterations and seconds; the last line is
 """
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -43,16 +48,20 @@ def _config(base: dict, mode: str, schedule: dict, calibration: bool,
     return ReconstructionConfig.model_validate(data)
 
 
-def _cases(scan: int, detector_px: int):
+def _cases(scan: int, detector_px: int, doses: tuple[float, ...]):
     params = SimulationParams(
         scan_shape=(scan, scan),
         detector_px=detector_px,
         detector_pixel_mrad=1.8975 * 64 / detector_px,
     )
-    for case in ErrorCase:
-        sim = simulate(case, params, np.random.default_rng(7))
+    runs = [(case, None) for case in ErrorCase]
+    runs += [(case, dose) for dose in doses for case in (ErrorCase.NONE, ErrorCase.MIXTURE)]
+    for case, dose in runs:
+        sim = simulate(case, dataclasses.replace(params, dose_e_per_A2=dose),
+                       np.random.default_rng(7))
         base = json.loads(sim.to_config().model_dump_json())
-        yield case.value, dataset_from_simulation(sim), base
+        name = case.value if dose is None else f"{case.value}_dose{dose:.0e}".replace("e+0", "e")
+        yield name, dataset_from_simulation(sim), base
     example = example_config()
     for name in ("mos2_df0A_32x32_h_mixture.h5", "mos2_df0A_32x32_h_mixture_dose1e5.h5"):
         path = SHARED / name
@@ -73,6 +82,8 @@ def main(argv=None) -> int:
     parser.add_argument("--only", default=None, help="comma-separated case names")
     parser.add_argument("--low-frequencies", default="stage3", choices=("stage2", "stage3"),
                         help="hpf.low_frequencies of the iCGD runs")
+    parser.add_argument("--dose", type=float, action="append", default=[],
+                        help="also run none and mixture with Poisson noise at this dose, e/Å²")
     args = parser.parse_args(argv)
     schedule = {"A": args.A, "B": args.B, "C": args.C, "final": args.final}
     print(f"schedule {schedule} calibration={args.calibration} "
@@ -81,7 +92,7 @@ def main(argv=None) -> int:
           + f" {'iters':>6} {'seconds':>8}")
     worst_icgd_over_nominal = 0.0
     min_gd_over_icgd = float("inf")
-    for name, dataset, base in _cases(args.scan, args.detector):
+    for name, dataset, base in _cases(args.scan, args.detector, tuple(args.dose)):
         if args.only and name not in args.only.split(","):
             continue
         truth = dataset.positions_true_A
