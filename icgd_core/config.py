@@ -35,6 +35,7 @@ __all__ = [
     "LineConfig",
     "LowFrequencySource",
     "Mode",
+    "NoiseModel",
     "PositionsConfig",
     "Precision",
     "ReconstructionConfig",
@@ -201,6 +202,17 @@ class CalibrationConfig(_Strict):
     """``jacobian`` (SVD of the CoM Jacobian symmetry) or ``fourier`` (CoM Bragg peaks)."""
 
 
+class NoiseModel(StrEnum):
+    """How the modulus constraint weighs the measured intensities."""
+
+    AMPLITUDE = "amplitude"
+    """Replace ``|Ψ|`` by ``√I`` (ePIE; Gaussian noise on amplitudes): noise-free or
+    high-count data."""
+    POISSON = "poisson"
+    """Step along the Poisson-likelihood gradient ``Ψ (I − |Ψ|²) / (2|Ψ|² + ε)``: zero mean at
+    the truth for counted data, where ``√I`` of sparse dark-field counts is biased."""
+
+
 class EngineConfig(_Strict):
     """The ePIE engine."""
 
@@ -214,6 +226,9 @@ class EngineConfig(_Strict):
     """Largest batch of non-overlapping positions processed at once; none = as large as possible."""
     precision: Precision = Precision.SINGLE
     """Precision of object, probe and wave arrays."""
+    noise_model: NoiseModel = NoiseModel.AMPLITUDE
+    """``amplitude`` (noise-free or high-count data) or ``poisson`` (counted, dose-limited data:
+    removes the scan expansion that sparse dark-field counts drive through ``amplitude``)."""
     device: Device = Device.CPU
     """``cpu`` (NumPy/SciPy) or ``gpu`` (needs the ``gpu`` extra)."""
     workers: Annotated[int, Field(ge=1, le=256)] | None = None

@@ -6,17 +6,17 @@ over every position and returns a new :class:`EngineState` (object and probe upd
 positions unchanged) with the error metric and, when asked, the raw GD shift of every position;
 the caller decides how positions move.
 
-Forward model (:mod:`icgd_core.conventions`): the window of position ``r`` starts at
-``floor(c) - K//2`` with ``c = (r - origin) / pixel``; the probe is moved by the remainder
-``f = c - floor(c)`` with a Fourier phase ramp, ``P_s = F⁻¹[F[P] · ramp(f)]``;
-``ψ = P_s · O_i``, ``Ψ = F[ψ]`` (orthonormal). Modulus constraint: ``χ = F⁻¹[Ψ (√I/|Ψ| − 1)]``
-(``= ψ' − ψ``). Updates: ``O_i += α conj(P_s) χ / max|P|²`` and
-``P += β S₋f[conj(O_i) χ] / max|O_i|²``, both from the estimates before the batch; ``max|P|²``
-is the probe's peak at the start of the pass (one step size per pass), ``max|O_i|²`` the
-patch's. The probe is kept in Fourier space during the pass, so un-shifting its update is a
-product with the conjugate ramp. Error: ``Σ(|Ψ| − √I)² / Σ I``, accumulated over the pass (each
-position against the estimates it met). Cost: four FFTs per position (exit wave there and back,
-shifted probe, probe update), three without probe update.
+Forward model (:mod:`icgd_core.conventions`): the window of position ``r`` starts at ``floor(c) -
+K//2`` with ``c = (r - origin) / pixel``; the probe is moved by the remainder ``f = c - floor(c)``
+with a Fourier phase ramp, ``P_s = F⁻¹[F[P] · ramp(f)]``; ``ψ = P_s · O_i``, ``Ψ = F[ψ]``
+(orthonormal). Modulus constraint: ``χ = F⁻¹[Ψ (√I/|Ψ| − 1)]`` (``= ψ' − ψ``), or its
+Poisson-likelihood counterpart (:mod:`.noise`). Updates: ``O_i += α conj(P_s) χ / max|P|²`` and ``P
++= β S₋f[conj(O_i) χ] / max|O_i|²``, both from the estimates before the batch; ``max|P|²`` is the
+probe's peak at the start of the pass (one step size per pass), ``max|O_i|²`` the patch's. The
+probe is kept in Fourier space during the pass, so un-shifting its update is a product with the
+conjugate ramp. Error: ``Σ(|Ψ| − √I)² / Σ I``, accumulated over the pass (each position against the
+estimates it met). Cost: four FFTs per position (exit wave there and back, shifted probe, probe
+update), three without probe update.
 
 Positions are processed in batches whose windows (with the one-pixel halo of the GD object
 gradient) do not overlap (:mod:`.batches`), so a batch's object update equals the sequential
@@ -36,6 +36,7 @@ from icgd_core.fft import default_workers
 from .batches import make_batches, windows_disjoint
 from .gradient import gd_step, gradient_terms
 from .grid import HALO_PX, check_inside, windows
+from .noise import POISSON_FLOOR_FRACTION, modulus_factor
 from .state import EngineState
 
 __all__ = ["EpiePlan", "IterationResult", "epie_iteration"]
@@ -121,6 +122,8 @@ class EpiePlan:
             float(np.max(amplitudes)) * 1e-10, float(np.finfo(self.real_dtype).tiny)
         )
         self.total_intensity = total
+        self.noise_model = config.noise_model
+        self.intensity_floor = POISSON_FLOOR_FRACTION * total / amplitudes.size
         self.alpha = float(config.alpha)
         self.beta = float(config.beta)
         self.workers = int(config.workers) if config.workers is not None else default_workers()
@@ -334,6 +337,11 @@ class _Pass:
     def _fft(self, a: np.ndarray, forward: bool, size: int) -> None:
         _fft_inplace(a, forward=forward, workers=self.plan.fft_workers(size))
 
+    def _factor(self, amplitude, modulus, residual) -> None:
+        plan = self.plan
+        modulus_factor(amplitude, modulus, residual, model=plan.noise_model,
+                       modulus_floor=plan.modulus_floor, intensity_floor=plan.intensity_floor)
+
     def single(self, i: int) -> None:
         """One position: the arithmetic of :meth:`batch` on (K, K) views, steps as scalars."""
         k = self.k
@@ -349,10 +357,10 @@ class _Pass:
         np.multiply(probe, patch, out=wave)
         _fft_inplace(wave, forward=True, workers=1)  # Ψ
         np.abs(wave, out=modulus)
-        np.subtract(self.plan.amplitudes[i], modulus, out=residual)  # √I − |Ψ|
+        amplitude = self.plan.amplitudes[i]
+        np.subtract(amplitude, modulus, out=residual)  # √I − |Ψ|
         self.residual_sum += float(np.vdot(residual, residual))
-        np.maximum(modulus, self.plan.modulus_floor, out=modulus)
-        np.divide(residual, modulus, out=residual)
+        self._factor(amplitude, modulus, residual)
         wave *= residual
         _fft_inplace(wave, forward=False, workers=1)
         chi = wave  # ψ' − ψ
@@ -399,10 +407,10 @@ class _Pass:
         np.multiply(probe, patch, out=wave)
         self._fft(wave, True, size)  # Ψ
         np.abs(wave, out=modulus)
-        np.subtract(plan.amplitudes[index], modulus, out=residual)  # √I − |Ψ|
+        amplitude = plan.amplitudes[index]
+        np.subtract(amplitude, modulus, out=residual)  # √I − |Ψ|
         self.residual_sum += float(np.vdot(residual, residual))
-        np.maximum(modulus, self.plan.modulus_floor, out=modulus)
-        np.divide(residual, modulus, out=residual)
+        self._factor(amplitude, modulus, residual)
         wave *= residual
         self._fft(wave, False, size)
         chi = wave  # ψ' − ψ
