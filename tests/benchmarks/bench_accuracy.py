@@ -38,8 +38,9 @@ def rms_error_A(positions_A: np.ndarray, truth_A: np.ndarray) -> float:
 
 
 def _config(base: dict, mode: str, schedule: dict, calibration: bool,
-            low_frequencies: str) -> ReconstructionConfig:
+            low_frequencies: str, noise_model: str) -> ReconstructionConfig:
     data = json.loads(json.dumps(base))
+    data["engine"]["noise_model"] = noise_model
     data["hpf"]["low_frequencies"] = low_frequencies
     data["mode"] = mode
     data["schedule"] = schedule
@@ -82,12 +83,14 @@ def main(argv=None) -> int:
     parser.add_argument("--only", default=None, help="comma-separated case names")
     parser.add_argument("--low-frequencies", default="stage3", choices=("stage2", "stage3"),
                         help="hpf.low_frequencies of the iCGD runs")
+    parser.add_argument("--noise-model", default="amplitude", choices=("amplitude", "poisson"),
+                        help="engine.noise_model of every run")
     parser.add_argument("--dose", type=float, action="append", default=[],
                         help="also run none and mixture with Poisson noise at this dose, e/Å²")
     args = parser.parse_args(argv)
     schedule = {"A": args.A, "B": args.B, "C": args.C, "final": args.final}
     print(f"schedule {schedule} calibration={args.calibration} "
-          f"low_frequencies={args.low_frequencies}")
+          f"low_frequencies={args.low_frequencies} noise_model={args.noise_model}")
     print(f"{'case':<40} {'nominal_A':>9} " + " ".join(f"{m + '_A':>9}" for m in MODES)
           + f" {'iters':>6} {'seconds':>8}")
     worst_icgd_over_nominal = 0.0
@@ -100,7 +103,8 @@ def main(argv=None) -> int:
         residual = {}
         started = time.perf_counter()
         for mode in MODES:
-            config = _config(base, mode, schedule, args.calibration, args.low_frequencies)
+            config = _config(base, mode, schedule, args.calibration, args.low_frequencies,
+                             args.noise_model)
             result = reconstruct(dataset, config)
             residual[mode] = rms_error_A(result.positions_final_A, truth)
         seconds = time.perf_counter() - started
