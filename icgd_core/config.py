@@ -205,6 +205,8 @@ class CalibrationConfig(_Strict):
 class NoiseModel(StrEnum):
     """How the modulus constraint weighs the measured intensities."""
 
+    AUTO = "auto"
+    """``poisson`` when every intensity is a whole number (counted data), else ``amplitude``."""
     AMPLITUDE = "amplitude"
     """Replace ``|Ψ|`` by ``√I`` (ePIE; Gaussian noise on amplitudes): noise-free or
     high-count data."""
@@ -226,9 +228,10 @@ class EngineConfig(_Strict):
     """Largest batch of non-overlapping positions processed at once; none = as large as possible."""
     precision: Precision = Precision.SINGLE
     """Precision of object, probe and wave arrays."""
-    noise_model: NoiseModel = NoiseModel.AMPLITUDE
-    """``amplitude`` (noise-free or high-count data) or ``poisson`` (counted, dose-limited data:
-    removes the scan expansion that sparse dark-field counts drive through ``amplitude``)."""
+    noise_model: NoiseModel = NoiseModel.AUTO
+    """``amplitude`` (noise-free or high-count data), ``poisson`` (counted, dose-limited data:
+    removes the scan expansion that sparse dark-field counts drive through ``amplitude``) or
+    ``auto`` (``poisson`` when every intensity is a whole number)."""
     device: Device = Device.CPU
     """``cpu`` (NumPy/SciPy) or ``gpu`` (needs the ``gpu`` extra)."""
     workers: Annotated[int, Field(ge=1, le=256)] | None = None

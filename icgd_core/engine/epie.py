@@ -30,7 +30,14 @@ import numpy as np
 import scipy.fft
 from numpy.lib.stride_tricks import sliding_window_view
 
-from icgd_core.config import ConfigError, Device, EngineConfig, PositionsConfig, Precision
+from icgd_core.config import (
+    ConfigError,
+    Device,
+    EngineConfig,
+    NoiseModel,
+    PositionsConfig,
+    Precision,
+)
 from icgd_core.fft import default_workers
 
 from .batches import make_batches, windows_disjoint
@@ -49,6 +56,16 @@ _CHUNK_PATTERNS = 256
 
 _THREADED_FFT_ELEMENTS = 1 << 18
 """Batched FFTs smaller than this (B·K² elements) run on one thread: faster on small ones."""
+
+
+def _resolve_noise_model(model: NoiseModel, counted: bool) -> NoiseModel:
+    """``auto`` becomes ``poisson`` for whole-number (counted) intensities, else ``amplitude``."""
+    if model is NoiseModel.AUTO:
+        return NoiseModel.POISSON if counted else NoiseModel.AMPLITUDE
+    elif model in (NoiseModel.AMPLITUDE, NoiseModel.POISSON):
+        return model
+    else:
+        raise ConfigError(f"engine.noise_model: unknown model {model!r}")
 
 
 @dataclass(frozen=True)
@@ -99,10 +116,13 @@ class EpiePlan:
         amplitudes = np.empty(patterns.shape, self.real_dtype)
         total = 0.0
         bad: list[int] = []
+        counted = config.noise_model is NoiseModel.AUTO
         for first in range(0, patterns.shape[0], _CHUNK_PATTERNS):
             chunk = slice(first, first + _CHUNK_PATTERNS)
             finite = np.isfinite(patterns[chunk]).all(axis=(1, 2))
             bad.extend((first + np.flatnonzero(~finite)).tolist())
+            if counted:
+                counted = bool(np.all(np.mod(patterns[chunk], 1) == 0))
             np.maximum(patterns[chunk], 0, out=amplitudes[chunk], casting="same_kind")
             total += float(np.sum(amplitudes[chunk], dtype=np.float64))
             np.sqrt(amplitudes[chunk], out=amplitudes[chunk])
@@ -122,7 +142,7 @@ class EpiePlan:
             float(np.max(amplitudes)) * 1e-10, float(np.finfo(self.real_dtype).tiny)
         )
         self.total_intensity = total
-        self.noise_model = config.noise_model
+        self.noise_model = _resolve_noise_model(config.noise_model, counted)
         self.intensity_floor = POISSON_FLOOR_FRACTION * total / amplitudes.size
         self.alpha = float(config.alpha)
         self.beta = float(config.beta)

@@ -11,7 +11,8 @@ import json
 import numpy as np
 import pytest
 
-from icgd_core.config import NoiseModel, ReconstructionConfig
+from icgd_core.config import EngineConfig, NoiseModel, ReconstructionConfig
+from icgd_core.engine import EpiePlan
 from icgd_core.engine.noise import modulus_factor
 from icgd_core.io import dataset_from_simulation
 from icgd_core.simulate import ErrorCase
@@ -58,7 +59,7 @@ def test_factors_agree_at_high_counts():
 def test_dark_model_pixels_stay_finite_and_inputs_are_kept():
     amplitude = np.array([0.0, 1.0, 3.0])
     kept = amplitude.copy()
-    for model in NoiseModel:
+    for model in (NoiseModel.AMPLITUDE, NoiseModel.POISSON):
         modulus = np.zeros(3)
         residual = amplitude - modulus
         modulus_factor(amplitude, modulus, residual, model=model, modulus_floor=1e-6,
@@ -95,7 +96,7 @@ def test_poisson_model_keeps_dose_limited_positions_unexpanded(make_simulation):
     base.update(mode="gd", schedule={"A": 20, "B": 100, "C": 130, "final": 0},
                 calibration={"enabled": False})
     results = {}
-    for model in NoiseModel:
+    for model in (NoiseModel.AMPLITUDE, NoiseModel.POISSON):
         base["engine"]["noise_model"] = model.value
         result = reconstruct(dataset, ReconstructionConfig.model_validate(base))
         results[model] = _scale_and_rms(result.positions_final_A, dataset.positions_true_A)
@@ -103,3 +104,17 @@ def test_poisson_model_keeps_dose_limited_positions_unexpanded(make_simulation):
     assert abs(scale) <= 0.005, results
     assert rms <= 0.05, results
     assert results[NoiseModel.AMPLITUDE][0] > 0.01, f"the data no longer show the bias: {results}"
+
+
+@pytest.mark.parametrize(
+    ("scale", "expected"),
+    [(1.0, NoiseModel.AMPLITUDE), (None, NoiseModel.POISSON)],
+    ids=["fractions", "counts"],
+)
+def test_auto_picks_poisson_for_counted_data(sim_none_16, scale, expected):
+    patterns = dataset_from_simulation(sim_none_16).patterns
+    if scale is None:
+        patterns = np.random.default_rng(2).poisson(patterns * 1e4).astype(np.float32)
+    assert EpiePlan(patterns, EngineConfig()).noise_model is expected
+    for model in (NoiseModel.AMPLITUDE, NoiseModel.POISSON):
+        assert EpiePlan(patterns, EngineConfig(noise_model=model)).noise_model is model
