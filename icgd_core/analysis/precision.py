@@ -30,6 +30,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy import ndimage, optimize
 
+from icgd_core._arrays import readonly
+
 __all__ = [
     "BondStatistics",
     "ColumnFit",
@@ -670,12 +672,6 @@ def lattice_displacements(
 # -- entry point -----------------------------------------------------------------------------
 
 
-def _readonly(a: np.ndarray) -> np.ndarray:
-    a = np.array(a)
-    a.flags.writeable = False
-    return a
-
-
 def precision_analysis(
     phase: np.ndarray,
     pixel_size_A: float,
@@ -730,10 +726,10 @@ def precision_analysis(
         angle_std_deg=bonds.angle_std_deg,
         displacement_rms_pm=100.0 * lattice.rms_A,
         lattice_basis_A=tuple(tuple(float(v) for v in row) for row in lattice.basis_A),
-        positions_A=_readonly(positions),
-        labels=_readonly(labels),
-        amplitudes_rad=_readonly(amplitudes),
-        displacements_A=_readonly(lattice.displacements_A),
-        distances_A=_readonly(bonds.distances_A),
-        angles_deg=_readonly(bonds.angles_deg),
+        positions_A=readonly(positions, copy=True),
+        labels=readonly(labels, copy=True),
+        amplitudes_rad=readonly(amplitudes, copy=True),
+        displacements_A=readonly(lattice.displacements_A, copy=True),
+        distances_A=readonly(bonds.distances_A, copy=True),
+        angles_deg=readonly(bonds.angles_deg, copy=True),
     )

@@ -6,17 +6,18 @@ over every position and returns a new :class:`EngineState` (object and probe upd
 positions unchanged) with the error metric and, when asked, the raw GD shift of every position;
 the caller decides how positions move.
 
-Forward model (:mod:`icgd_core.conventions`): the window of position ``r`` starts at ``floor(c) -
-K//2`` with ``c = (r - origin) / pixel``; the probe is moved by the remainder ``f = c - floor(c)``
-with a Fourier phase ramp, ``P_s = F⁻¹[F[P] · ramp(f)]``; ``ψ = P_s · O_i``, ``Ψ = F[ψ]``
-(orthonormal). Modulus constraint: ``χ = F⁻¹[Ψ (√I/|Ψ| − 1)]`` (``= ψ' − ψ``), or its
-Poisson-likelihood counterpart (:mod:`.noise`). Updates: ``O_i += α conj(P_s) χ / max|P|²`` and ``P
-+= β S₋f[conj(O_i) χ] / max|O_i|²``, both from the estimates before the batch; ``max|P|²`` is the
-probe's peak at the start of the pass (one step size per pass), ``max|O_i|²`` the patch's. The
-probe is kept in Fourier space during the pass, so un-shifting its update is a product with the
-conjugate ramp. Error: ``Σ(|Ψ| − √I)² / Σ I``, accumulated over the pass (each position against the
-estimates it met). Cost: four FFTs per position (exit wave there and back, shifted probe, probe
-update), three without probe update.
+Forward model (:mod:`icgd_core.conventions`): the window of position ``r`` starts at
+``floor(c) - K//2`` with ``c = (r - origin) / pixel``; the probe is moved by the remainder
+``f = c - floor(c)`` with a Fourier phase ramp, ``P_s = F⁻¹[F[P] · ramp(f)]``;
+``ψ = P_s · O_i``, ``Ψ = F[ψ]`` (orthonormal). Modulus constraint: ``χ = F⁻¹[Ψ (√I/|Ψ| − 1)]``
+(``= ψ' − ψ``), or its Poisson-likelihood counterpart (:mod:`.noise`). Updates:
+``O_i += α conj(P_s) χ / max|P|²`` and ``P += β S₋f[conj(O_i) χ] / max|O_i|²``, both from
+the estimates before the batch; ``max|P|²`` is the probe's peak at the start of the pass (one
+step size per pass), ``max|O_i|²`` the patch's. The probe is kept in Fourier space during the
+pass, so un-shifting its update is a product with the conjugate ramp. Error:
+``Σ(|Ψ| − √I)² / Σ I``, accumulated over the pass (each position against the estimates it met).
+Cost: four FFTs per position (exit wave there and back, shifted probe, probe update), three
+without probe update.
 
 Positions are processed in batches whose windows (with the one-pixel halo of the GD object
 gradient) do not overlap (:mod:`.batches`), so a batch's object update equals the sequential

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from icgd_core._arrays import readonly
 from icgd_core.config import DataConfig, DataFormat, ExperimentConfig
 from icgd_core.conventions import REAL
 from icgd_core.io._source import FrameSource, physical_memory_bytes
@@ -71,11 +72,6 @@ class Dataset:
     def window_px(self) -> int:
         """K."""
         return self.patterns.shape[-1]
-
-
-def _readonly(a: np.ndarray) -> np.ndarray:
-    a.flags.writeable = False
-    return a
 
 
 def _bin(frames: np.ndarray, b: int) -> np.ndarray:
@@ -247,10 +243,10 @@ def _load(
     nominal, true = _positions(src, plan, data, experiment)
     pixel_invA = experiment.pixel_invA * plan.detector_bin
     return Dataset(
-        patterns=_readonly(patterns),
+        patterns=readonly(patterns),
         scan_shape=plan.scan_shape,
-        positions_nominal_A=_readonly(np.ascontiguousarray(nominal, dtype=np.float64)),
-        positions_true_A=None if true is None else _readonly(np.ascontiguousarray(true)),
+        positions_nominal_A=readonly(np.ascontiguousarray(nominal, dtype=np.float64)),
+        positions_true_A=None if true is None else readonly(np.ascontiguousarray(true)),
         pixel_size_A=real_space_pixel_A(ky, pixel_invA),
         sha256=sha256,
         source=src.location,

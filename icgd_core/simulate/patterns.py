@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from icgd_core._arrays import readonly
 from icgd_core.config import (
     DataConfig,
     ExperimentConfig,
@@ -144,11 +145,6 @@ class Simulation:
         return ReconstructionConfig(experiment=self.params.experiment(), data=DataConfig())
 
 
-def _readonly(a: np.ndarray) -> np.ndarray:
-    a.flags.writeable = False
-    return a
-
-
 def diffraction_patterns(
     positions_A: np.ndarray,
     probe: np.ndarray,
@@ -224,12 +220,12 @@ def simulate(case: ErrorCase, params: SimulationParams, rng: np.random.Generator
     return Simulation(
         case=case,
         params=params,
-        patterns=_readonly(intensity.reshape(ny, nx, k, k)),
-        positions_nominal_A=_readonly(nominal.astype(POSITION)),
-        positions_true_A=_readonly(true.astype(POSITION)),
+        patterns=readonly(intensity.reshape(ny, nx, k, k)),
+        positions_nominal_A=readonly(nominal.astype(POSITION)),
+        positions_true_A=readonly(true.astype(POSITION)),
         errors=errors,
-        object_true=_readonly(obj),
+        object_true=readonly(obj),
         object_origin_A=origin,
         pixel_size_A=dx,
-        probe_true=_readonly((probe_unit * np.float32(math.sqrt(total))).astype(COMPLEX)),
+        probe_true=readonly((probe_unit * np.float32(math.sqrt(total))).astype(COMPLEX)),
     )

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from icgd_core.config import ReconstructionConfig, example_config
+from icgd_core.config import NoiseModel, ReconstructionConfig, example_config
 from icgd_core.io import dataset_from_simulation, load_dataset
 from icgd_core.simulate import ErrorCase, SimulationParams, simulate
 from icgd_core.workflow import reconstruct
@@ -37,8 +37,11 @@ def rms_error_A(positions_A: np.ndarray, truth_A: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(error**2, axis=1))))
 
 
-def _config(base: dict, mode: str, schedule: dict, calibration: bool,
-            low_frequencies: str, noise_model: str) -> ReconstructionConfig:
+def reconstruction_config(base: dict, mode: str, schedule: dict, *, calibration: bool = False,
+                          low_frequencies: str = "stage3",
+                          noise_model: str = NoiseModel.AUTO.value) -> ReconstructionConfig:
+    """``base`` (a config as JSON data) run in ``mode`` with ``schedule``; line pieces grow four
+    times over stage 2."""
     data = json.loads(json.dumps(base))
     data["engine"]["noise_model"] = noise_model
     data["hpf"]["low_frequencies"] = low_frequencies
@@ -83,8 +86,9 @@ def main(argv=None) -> int:
     parser.add_argument("--only", default=None, help="comma-separated case names")
     parser.add_argument("--low-frequencies", default="stage3", choices=("stage2", "stage3"),
                         help="hpf.low_frequencies of the iCGD runs")
-    parser.add_argument("--noise-model", default="amplitude", choices=("amplitude", "poisson"),
-                        help="engine.noise_model of every run")
+    parser.add_argument("--noise-model", default=NoiseModel.AUTO.value,
+                        choices=[m.value for m in NoiseModel],
+                        help="engine.noise_model of every run (default: the config's)")
     parser.add_argument("--dose", type=float, action="append", default=[],
                         help="also run none and mixture with Poisson noise at this dose, e/Å²")
     args = parser.parse_args(argv)
@@ -103,8 +107,9 @@ def main(argv=None) -> int:
         residual = {}
         started = time.perf_counter()
         for mode in MODES:
-            config = _config(base, mode, schedule, args.calibration, args.low_frequencies,
-                             args.noise_model)
+            config = reconstruction_config(base, mode, schedule, calibration=args.calibration,
+                                           low_frequencies=args.low_frequencies,
+                                           noise_model=args.noise_model)
             result = reconstruct(dataset, config)
             residual[mode] = rms_error_A(result.positions_final_A, truth)
         seconds = time.perf_counter() - started

@@ -15,34 +15,15 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
-import numpy as np
+from bench_accuracy import MODES, SHARED, reconstruction_config, rms_error_A
 
 from icgd_core.analysis import PrecisionOptions, precision_analysis, weak_phase_rad
-from icgd_core.config import ReconstructionConfig, example_config
+from icgd_core.config import example_config
 from icgd_core.io import load_dataset
 from icgd_core.workflow import reconstruct
 
-SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 DATASET = "mos2_df0A_32x32_h_mixture.h5"
-MODES = ("none", "gd", "icgd")
-
-
-def rms_error_A(positions_A: np.ndarray, truth_A: np.ndarray) -> float:
-    """RMS distance after removing the mean translation, Å."""
-    error = positions_A - truth_A
-    error = error - error.mean(axis=0)
-    return float(np.sqrt(np.mean(np.sum(error**2, axis=1))))
-
-
-def _config(base: dict, mode: str, schedule: dict, calibration: bool) -> ReconstructionConfig:
-    data = json.loads(json.dumps(base))
-    data["mode"] = mode
-    data["schedule"] = schedule
-    data["calibration"]["enabled"] = calibration
-    data["line"]["pieces_every"] = max(1, (schedule["B"] - schedule["A"]) // 4)
-    return ReconstructionConfig.model_validate(data)
 
 
 def main(argv=None) -> int:
@@ -72,7 +53,8 @@ def main(argv=None) -> int:
           f"{'seconds':>8}")
     for mode in args.modes.split(","):
         started = time.perf_counter()
-        result = reconstruct(dataset, _config(base, mode, schedule, args.calibration))
+        config = reconstruction_config(base, mode, schedule, calibration=args.calibration)
+        result = reconstruct(dataset, config)
         scan = result.positions_final_A
         options = PrecisionOptions(region_lo_A=tuple(scan.min(axis=0) + args.margin),
                                    region_hi_A=tuple(scan.max(axis=0) - args.margin))
