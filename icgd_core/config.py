@@ -232,6 +232,12 @@ class EngineConfig(_Strict):
     """``amplitude`` (noise-free or high-count data), ``poisson`` (counted, dose-limited data:
     removes the scan expansion that sparse dark-field counts drive through ``amplitude``) or
     ``auto`` (``poisson`` when every intensity is a whole number)."""
+    upsample: Annotated[int, Field(ge=1, le=4)] = 1
+    """Object grid this many times finer than the detector defines (``1 / (K Δk)``); the model's
+    diffraction window grows to ``upsample × K`` and the frequencies beyond the detector are left
+    free. 2 for sharp atomic potentials, whose scattering beyond the detector edge a coarse grid
+    cannot hold (it biases the positions by 0.05–0.2 Å); costs about ``upsample²`` in time;
+    [1, 4]."""
     device: Device = Device.CPU
     """``cpu`` (NumPy/SciPy) or ``gpu`` (needs the ``gpu`` extra)."""
     workers: Annotated[int, Field(ge=1, le=256)] | None = None
@@ -385,9 +391,14 @@ def example_config() -> ReconstructionConfig:
 
 
 class Geometry(_Strict):
-    """Derived sampling of a config applied to a detector of ``window_px`` pixels."""
+    """Derived sampling of a config applied to a detector of ``detector_px`` pixels.
+
+    ``window_px`` (probe window and model diffraction window) is ``engine.upsample ×
+    detector_px``; ``pixel_size_A`` is the object pixel, ``1 / (window_px Δk)``.
+    """
 
     window_px: int
+    detector_px: int
     pixel_size_A: float
     aperture_radius_px: float
     probe_radius_A: float
@@ -429,6 +440,11 @@ def check_geometry(config: ReconstructionConfig, detector_shape: tuple[int, int]
             f"experiment.defocus_A: the probe (diameter ≈ {2 * probe_radius:.1f} Å) does not fit "
             f"its {window_A:.1f} Å window; reduce the defocus or use a finer detector sampling"
         )
+    upsample = config.engine.upsample
     return Geometry(
-        window_px=ky, pixel_size_A=dx, aperture_radius_px=radius_px, probe_radius_A=probe_radius
+        window_px=ky * upsample,
+        detector_px=ky,
+        pixel_size_A=dx / upsample,
+        aperture_radius_px=radius_px,
+        probe_radius_A=probe_radius,
     )

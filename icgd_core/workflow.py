@@ -118,7 +118,8 @@ def _initial_checkpoint(
                                _rms(calibrated - nominal))
             )
     state = initial_state(
-        patterns, calibrated, geometry.pixel_size_A, config.experiment, config.data
+        patterns, calibrated, geometry.pixel_size_A, config.experiment, config.data,
+        upsample=config.engine.upsample,
     )
     rng = np.random.default_rng(config.seed)
     checkpoint = Checkpoint(

@@ -49,6 +49,22 @@ def register(subparsers) -> None:
         metavar="E_PER_A2",
         help="dose in e/Å² with Poisson noise (default: noise-free)",
     )
+    parser.add_argument(
+        "--column-sigma",
+        type=_positive_float,
+        default=None,
+        metavar="A",
+        help="atom-column width σ in Å (default 0.4, smooth; 0.15 is like a real potential)",
+    )
+    parser.add_argument(
+        "--oversample",
+        type=_positive_int,
+        default=1,
+        metavar="U",
+        help="sample exit waves U times finer and keep the detector's pixels, so scattering "
+        "beyond its edge is lost as on a real detector (default 1; reconstruct with "
+        "engine.upsample = U)",
+    )
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     parser.set_defaults(run=_run)
 
@@ -58,10 +74,14 @@ def _run(args) -> int:
 
     from icgd.cli import EXIT_OK, EXIT_USAGE
     from icgd_core.io import write_simulation_h5
-    from icgd_core.simulate import ErrorCase, SimulationParams, simulate
+    from icgd_core.simulate import CrystalParams, ErrorCase, SimulationParams, simulate
 
     try:
-        params = SimulationParams(scan_shape=(args.scan, args.scan), dose_e_per_A2=args.dose)
+        crystal = CrystalParams() if args.column_sigma is None else CrystalParams(
+            column_sigma_A=args.column_sigma
+        )
+        params = SimulationParams(scan_shape=(args.scan, args.scan), dose_e_per_A2=args.dose,
+                                  oversample=args.oversample, crystal=crystal)
         sim = simulate(ErrorCase(args.case), params, np.random.default_rng(args.seed))
     except ValueError as exc:
         print(f"icgd simulate: {exc}", file=sys.stderr)

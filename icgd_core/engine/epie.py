@@ -14,7 +14,10 @@ Forward model (:mod:`icgd_core.conventions`): the window of position ``r`` start
 ``O_i += α conj(P_s) χ / max|P|²`` and ``P += β S₋f[conj(O_i) χ] / max|O_i|²``, both from
 the estimates before the batch; ``max|P|²`` is the probe's peak at the start of the pass (one
 step size per pass), ``max|O_i|²`` the patch's. The probe is kept in Fourier space during the
-pass, so un-shifting its update is a product with the conjugate ramp. Error:
+pass, so un-shifting its update is a product with the conjugate ramp. With
+``engine.upsample = u > 1`` the window (probe, object patch, model diffraction pattern) is
+``u K`` pixels of ``pixel / u``: the modulus constraint acts on the detector's ``K × K``
+frequencies only and leaves the rest of ``Ψ`` as the model has it. Error:
 ``Σ(|Ψ| − √I)² / Σ I``, accumulated over the pass (each position against the estimates it met).
 Cost: four FFTs per position (exit wave there and back, shifted probe, probe update), three
 without probe update.
@@ -148,16 +151,27 @@ class EpiePlan:
         self.alpha = float(config.alpha)
         self.beta = float(config.beta)
         self.workers = int(config.workers) if config.workers is not None else default_workers()
-        k = patterns.shape[1]
+        self.upsample = int(config.upsample)
+        detector = patterns.shape[1]
+        k = detector * self.upsample
+        # Index of each detector frequency (in the amplitudes' FFT order) in the model window.
+        self.measured_index = np.mod(
+            np.round(np.fft.fftfreq(detector) * detector).astype(np.intp), k
+        )
         self.max_batch = max(1, _BUFFER_ELEMENTS // (k * k))
         if config.batch_size is not None:
             self.max_batch = min(self.max_batch, int(config.batch_size))
         self._workspace: _Workspace | None = None
 
     @property
-    def window_px(self) -> int:
-        """``K``: detector (and probe window) side in pixels."""
+    def detector_px(self) -> int:
+        """``K``: detector side in pixels."""
         return int(self.amplitudes.shape[1])
+
+    @property
+    def window_px(self) -> int:
+        """``upsample × K``: probe window (and model diffraction window) side in pixels."""
+        return self.detector_px * self.upsample
 
     @property
     def n_positions(self) -> int:
@@ -182,16 +196,22 @@ class EpiePlan:
     def _workspace_for(self, capacity: int) -> "_Workspace":
         if self._workspace is None or self._workspace.capacity < capacity:
             self._workspace = _Workspace(
-                capacity, self.window_px, self.complex_dtype, self.real_dtype
+                capacity, self.window_px, self.detector_px, self.complex_dtype, self.real_dtype
             )
         return self._workspace
 
 
 class _Workspace:
     """Preallocated work arrays for batches of up to ``capacity`` windows, and fixed views of
-    them for one-position batches."""
+    them for one-position batches.
 
-    def __init__(self, capacity: int, k: int, complex_dtype, real_dtype):
+    ``modulus`` and ``residual`` hold the detector's ``detector × detector`` frequencies. When
+    the window is larger (upsampling), ``factor`` is the window-sized modulus factor, zero
+    outside the detector (only its detector pixels are ever written), and ``window_real`` a
+    window-sized real buffer; otherwise both are ``residual`` and ``modulus``.
+    """
+
+    def __init__(self, capacity: int, k: int, detector: int, complex_dtype, real_dtype):
         kh = k + 2 * HALO_PX
         shape = (capacity, k, k)
         self.capacity = capacity
@@ -201,8 +221,13 @@ class _Workspace:
         self.aux = np.empty(shape, complex_dtype)
         self.difference = np.empty((capacity, 2, k, kh), complex_dtype)
         self.gradient = np.empty((capacity, 2, k, k), complex_dtype)
-        self.modulus = np.empty(shape, real_dtype)
-        self.residual = np.empty(shape, real_dtype)
+        self.modulus = np.empty((capacity, detector, detector), real_dtype)
+        self.residual = np.empty((capacity, detector, detector), real_dtype)
+        if detector == k:
+            self.factor, self.window_real = self.residual, self.modulus
+        else:
+            self.factor = np.zeros(shape, real_dtype)
+            self.window_real = np.empty(shape, real_dtype)
         # Central differences on the flattened halo: rows 1..K of the halo, all columns, are
         # one contiguous run, so each difference is a contiguous subtraction whose columns
         # 1..K are the window's (see gradient.py).
@@ -358,10 +383,26 @@ class _Pass:
     def _fft(self, a: np.ndarray, forward: bool, size: int) -> None:
         _fft_inplace(a, forward=forward, workers=self.plan.fft_workers(size))
 
-    def _factor(self, amplitude, modulus, residual) -> None:
+    def _modulus_step(self, wave, amplitude, modulus, residual, factor) -> None:
+        """``Ψ`` (``wave``) → ``Ψ f``, the Fourier-space correction; adds to the error sum.
+
+        ``modulus``, ``residual`` and ``amplitude`` are the detector's pixels; ``factor`` is
+        ``residual`` itself, or (upsampling) the window-sized factor, zero off the detector.
+        """
         plan = self.plan
+        index = plan.measured_index
+        whole = plan.upsample == 1
+        if whole:
+            np.abs(wave, out=modulus)
+        else:
+            np.abs(wave[..., index[:, None], index[None, :]], out=modulus)
+        np.subtract(amplitude, modulus, out=residual)  # √I − |Ψ|
+        self.residual_sum += float(np.vdot(residual, residual))
         modulus_factor(amplitude, modulus, residual, model=plan.noise_model,
                        modulus_floor=plan.modulus_floor, intensity_floor=plan.intensity_floor)
+        if not whole:
+            factor[..., index[:, None], index[None, :]] = residual
+        wave *= factor
 
     def single(self, i: int) -> None:
         """One position: the arithmetic of :meth:`batch` on (K, K) views, steps as scalars."""
@@ -377,12 +418,7 @@ class _Pass:
         _fft_inplace(probe, forward=False, workers=1)  # P_s
         np.multiply(probe, patch, out=wave)
         _fft_inplace(wave, forward=True, workers=1)  # Ψ
-        np.abs(wave, out=modulus)
-        amplitude = self.plan.amplitudes[i]
-        np.subtract(amplitude, modulus, out=residual)  # √I − |Ψ|
-        self.residual_sum += float(np.vdot(residual, residual))
-        self._factor(amplitude, modulus, residual)
-        wave *= residual
+        self._modulus_step(wave, self.plan.amplitudes[i], modulus, residual, ws.factor[0])
         _fft_inplace(wave, forward=False, workers=1)
         chi = wave  # ψ' − ψ
         if self.gd:
@@ -400,7 +436,7 @@ class _Pass:
         # step; the probe step β / max|O_i|² (relative to it) rides on the un-shifting ramp.
         chi *= self.object_step
         if self.update_probe:
-            peak = max(float(np.abs(patch, out=modulus).max()) ** 2, self.tiny)
+            peak = max(float(np.abs(patch, out=ws.window_real[0]).max()) ** 2, self.tiny)
             np.conjugate(patch, out=aux)
             aux *= chi
             _fft_inplace(aux, forward=True, workers=1)
@@ -427,12 +463,7 @@ class _Pass:
         self._fft(probe, False, size)  # P_s
         np.multiply(probe, patch, out=wave)
         self._fft(wave, True, size)  # Ψ
-        np.abs(wave, out=modulus)
-        amplitude = plan.amplitudes[index]
-        np.subtract(amplitude, modulus, out=residual)  # √I − |Ψ|
-        self.residual_sum += float(np.vdot(residual, residual))
-        self._factor(amplitude, modulus, residual)
-        wave *= residual
+        self._modulus_step(wave, plan.amplitudes[index], modulus, residual, ws.factor[:size])
         self._fft(wave, False, size)
         chi = wave  # ψ' − ψ
         if self.gd:
@@ -444,8 +475,8 @@ class _Pass:
             return
         chi *= self.object_step
         if self.update_probe:
-            np.abs(patch, out=modulus)
-            peak = modulus.reshape(size, -1).max(axis=1).astype(np.float64) ** 2
+            patch_modulus = np.abs(patch, out=ws.window_real[:size])
+            peak = patch_modulus.reshape(size, -1).max(axis=1).astype(np.float64) ** 2
             step = plan.beta / np.maximum(peak, self.tiny) / self.object_step
             np.conjugate(patch, out=aux)
             aux *= chi

@@ -100,12 +100,15 @@ def initial_state(
     data: DataConfig,
     *,
     margin_px: int | None = None,
+    upsample: int = 1,
 ) -> EngineState:
     """The starting state: probe from physics, object of ones, grid sized from the positions.
 
     ``patterns``: intensities ``(N, K, K)``; the probe carries their mean sum (Parseval, with the
     orthonormal FFT). The detector pixel is ``experiment``'s times ``data.detector_bin``.
     ``margin_px`` (default ``8 + 10 %`` of the scan's extent) leaves room for positions to move.
+    ``upsample``: the probe window is ``upsample × K`` pixels of ``pixel_size_A`` (which the
+    caller has divided by ``upsample``), the same Δk, the probe's aperture unchanged.
     """
     patterns = np.asarray(patterns)
     if patterns.ndim != 3 or patterns.shape[1] != patterns.shape[2]:
@@ -116,7 +119,9 @@ def initial_state(
             f"positions_A: need ({patterns.shape[0]}, 2) positions for {patterns.shape[0]} "
             f"patterns, got {positions.shape}"
         )
-    k = patterns.shape[1]
+    if not (isinstance(upsample, int) and upsample >= 1):
+        raise ValueError(f"upsample: need a whole number ≥ 1, got {upsample!r}")
+    k = patterns.shape[1] * upsample
     if margin_px is None:
         extent_px = float(np.max(np.ptp(positions, axis=0))) / pixel_size_A
         margin_px = 8 + int(np.ceil(0.1 * extent_px))

@@ -213,9 +213,11 @@ def write_simulation_h5(sim: "Simulation", path: str | os.PathLike) -> Path:
         "rms_nominal_error_A": float(np.sqrt(np.mean(np.sum(diff_centred**2, axis=1)))),
         "rms_nominal_error_note": "RMS |true - nominal| after removing the mean translation",
         "max_nominal_error_A": float(np.max(np.linalg.norm(diff_centred, axis=1))),
+        "oversample": p.oversample,
         "simulation": (
             "icgd_core.simulate: analytic Gaussian-column phase object (1H-MoS2-like) sampled at "
-            "each true position, single slice, orthonormal FFT of the whole probe window"
+            "each true position, single slice, orthonormal FFT of a probe window `oversample` "
+            "times finer, the central detector pixels kept"
         ),
         "software_version": _software_version(),
         "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),

@@ -58,6 +58,10 @@ class SimulationParams:
     """``(Ny, Nx)`` scan points; x (axis 1) is the fast axis."""
     scan_step_A: float = 0.3
     """Nominal scan step, Å."""
+    oversample: int = 1
+    """Exit waves sampled this many times finer than the reconstruction pixel; the detector
+    keeps the central ``detector_px`` pixels of the wider pattern, so what scatters beyond its
+    edge is lost, as on a real detector (1: the window is the detector, nothing is lost)."""
     dose_e_per_A2: float | None = None
     """Dose, e/Å² (electrons per position = dose × step²) with Poisson noise; none = noise-free
     intensities that sum to 1 per position (fractions of the incident probe)."""
@@ -72,6 +76,8 @@ class SimulationParams:
             raise ValueError(f"scan_shape must be positive, got {self.scan_shape}")
         if self.detector_px < 8:
             raise ValueError(f"detector_px must be ≥ 8, got {self.detector_px}")
+        if not (isinstance(self.oversample, int) and 1 <= self.oversample <= 8):
+            raise ValueError(f"oversample must be a whole number in [1, 8], got {self.oversample}")
         if not self.scan_step_A > 0:
             raise ValueError(f"scan_step_A must be > 0, got {self.scan_step_A}")
         if self.dose_e_per_A2 is not None and not self.dose_e_per_A2 > 0:
@@ -191,6 +197,7 @@ def simulate(case: ErrorCase, params: SimulationParams, rng: np.random.Generator
     rng_errors, rng_noise = rng.spawn(2)
     k = params.detector_px
     dx = params.pixel_size_A
+    k_wide = k * params.oversample
     nominal = raster_positions(params.scan_shape, params.scan_step_A, centre_A=_SCAN_CENTRE_A)
     errors = scan_errors(
         case, nominal, params.scan_shape, _SCAN_CENTRE_A, params.errors, rng_errors
@@ -199,15 +206,21 @@ def simulate(case: ErrorCase, params: SimulationParams, rng: np.random.Generator
 
     electrons = params.electrons_per_position
     total = 1.0 if electrons is None else electrons
-    probe_unit = make_probe(
-        k,
-        params.energy_eV,
-        params.semiangle_mrad,
-        params.pixel_invA,
-        Aberrations(C10_A=-params.defocus_A),
-        total_intensity=1.0,
+    probe_unit, probe_wide = (
+        make_probe(
+            side,
+            params.energy_eV,
+            params.semiangle_mrad,
+            params.pixel_invA,
+            Aberrations(C10_A=-params.defocus_A),
+            total_intensity=1.0,
+        )
+        for side in (k, k_wide)
     )
-    intensity = diffraction_patterns(true, probe_unit, dx, params.crystal)
+    intensity = diffraction_patterns(true, probe_wide, dx / params.oversample, params.crystal)
+    if k_wide != k:  # the detector: the central K × K of the wider pattern (zero at K_wide//2)
+        first = k_wide // 2 - k // 2
+        intensity = np.ascontiguousarray(intensity[:, first : first + k, first : first + k])
     if electrons is not None:
         intensity = rng_noise.poisson(intensity.astype(np.float64) * electrons).astype(REAL)
 

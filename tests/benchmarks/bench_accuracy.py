@@ -2,10 +2,12 @@
 shared multislice MoS2 datasets, with long schedules.
 
     python tests/benchmarks/bench_accuracy.py [--scan 32] [--A 50 --B 650 --C 800 --final 50]
-        [--dose 1e6]
+        [--dose 1e6] [--column-sigma 0.15 --oversample 2] [--upsample 2]
 
 ``--dose`` adds Poisson-noise rows (``none`` and ``mixture`` at that dose, e/Å²) to the
-noise-free ones.
+noise-free ones. ``--column-sigma`` and ``--oversample`` set the simulated specimen's column
+width (Å) and how much finer its exit waves are sampled than the detector defines (scattering
+beyond the detector is lost); ``--upsample`` is ``engine.upsample`` of every run.
 
 Prints one row per (case, mode): nominal RMS error, residual RMS error (both after removing the
 mean translation, Å), iterations and seconds; the last line is
@@ -23,7 +25,7 @@ import numpy as np
 
 from icgd_core.config import NoiseModel, ReconstructionConfig, example_config
 from icgd_core.io import dataset_from_simulation, load_dataset
-from icgd_core.simulate import ErrorCase, SimulationParams, simulate
+from icgd_core.simulate import CrystalParams, ErrorCase, SimulationParams, simulate
 from icgd_core.workflow import reconstruct
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
@@ -39,11 +41,13 @@ def rms_error_A(positions_A: np.ndarray, truth_A: np.ndarray) -> float:
 
 def reconstruction_config(base: dict, mode: str, schedule: dict, *, calibration: bool = False,
                           low_frequencies: str = "stage3",
-                          noise_model: str = NoiseModel.AUTO.value) -> ReconstructionConfig:
+                          noise_model: str = NoiseModel.AUTO.value,
+                          upsample: int = 1) -> ReconstructionConfig:
     """``base`` (a config as JSON data) run in ``mode`` with ``schedule``; line pieces grow four
     times over stage 2."""
     data = json.loads(json.dumps(base))
     data["engine"]["noise_model"] = noise_model
+    data["engine"]["upsample"] = upsample
     data["hpf"]["low_frequencies"] = low_frequencies
     data["mode"] = mode
     data["schedule"] = schedule
@@ -52,11 +56,17 @@ def reconstruction_config(base: dict, mode: str, schedule: dict, *, calibration:
     return ReconstructionConfig.model_validate(data)
 
 
-def _cases(scan: int, detector_px: int, doses: tuple[float, ...]):
+def _cases(scan: int, detector_px: int, doses: tuple[float, ...], *,
+           column_sigma_A: float | None, oversample: int):
+    crystal = CrystalParams() if column_sigma_A is None else CrystalParams(
+        column_sigma_A=column_sigma_A
+    )
     params = SimulationParams(
         scan_shape=(scan, scan),
         detector_px=detector_px,
         detector_pixel_mrad=1.8975 * 64 / detector_px,
+        oversample=oversample,
+        crystal=crystal,
     )
     runs = [(case, None) for case in ErrorCase]
     runs += [(case, dose) for dose in doses for case in (ErrorCase.NONE, ErrorCase.MIXTURE)]
@@ -91,15 +101,24 @@ def main(argv=None) -> int:
                         help="engine.noise_model of every run (default: the config's)")
     parser.add_argument("--dose", type=float, action="append", default=[],
                         help="also run none and mixture with Poisson noise at this dose, e/Å²")
+    parser.add_argument("--column-sigma", type=float, default=None,
+                        help="simulated column width σ, Å (default: the simulator's)")
+    parser.add_argument("--oversample", type=int, default=1,
+                        help="simulated exit waves this many times finer than the detector")
+    parser.add_argument("--upsample", type=int, default=1, help="engine.upsample of every run")
     args = parser.parse_args(argv)
     schedule = {"A": args.A, "B": args.B, "C": args.C, "final": args.final}
     print(f"schedule {schedule} calibration={args.calibration} "
-          f"low_frequencies={args.low_frequencies} noise_model={args.noise_model}")
+          f"low_frequencies={args.low_frequencies} noise_model={args.noise_model} "
+          f"column_sigma={args.column_sigma} oversample={args.oversample} "
+          f"upsample={args.upsample}")
     print(f"{'case':<40} {'nominal_A':>9} " + " ".join(f"{m + '_A':>9}" for m in MODES)
           + f" {'iters':>6} {'seconds':>8}")
     worst_icgd_over_nominal = 0.0
     min_gd_over_icgd = float("inf")
-    for name, dataset, base in _cases(args.scan, args.detector, tuple(args.dose)):
+    for name, dataset, base in _cases(args.scan, args.detector, tuple(args.dose),
+                                      column_sigma_A=args.column_sigma,
+                                      oversample=args.oversample):
         if args.only and name not in args.only.split(","):
             continue
         truth = dataset.positions_true_A
@@ -109,7 +128,8 @@ def main(argv=None) -> int:
         for mode in MODES:
             config = reconstruction_config(base, mode, schedule, calibration=args.calibration,
                                            low_frequencies=args.low_frequencies,
-                                           noise_model=args.noise_model)
+                                           noise_model=args.noise_model,
+                                           upsample=args.upsample)
             result = reconstruct(dataset, config)
             residual[mode] = rms_error_A(result.positions_final_A, truth)
         seconds = time.perf_counter() - started

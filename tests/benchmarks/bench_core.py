@@ -5,7 +5,8 @@ Run: ``python tests/benchmarks/bench_core.py [--repeats R]``. For each case (a 3
 pixel of the bundled MoS2 data) it prints the seconds per iteration (ePIE object + probe update
 + GD position update), the floor (two FFTs per position with the same library, thread count and
 batch shapes, timed in the same run), their ratio and the peak RSS. The last line is
-``ratio_to_fft_floor=<worst ratio>``.
+``ratio_to_fft_floor=<worst ratio>``. ``--upsample U`` runs the same detector data on the
+``engine.upsample = U`` model (windows of ``U`` × the detector, floor of the same windows).
 """
 
 import argparse
@@ -71,6 +72,20 @@ def _dataset(scan: int, k: int, rng: np.random.Generator):
     return patterns, state
 
 
+def _upsampled(state: EngineState, upsample: int) -> EngineState:
+    """The start state on a grid ``upsample`` times finer (same Å, same Δk)."""
+    if upsample == 1:
+        return state
+    k = state.window_px * upsample
+    pixel_A = state.pixel_size_A / upsample
+    grid = object_grid(state.positions_A, pixel_A, k, margin_px=4)
+    pixel_invA = detector_pixel_invA(ENERGY_EV, pixel_mrad=DETECTOR_PIXEL_MRAD)
+    probe = make_probe(k, ENERGY_EV, SEMIANGLE_MRAD, pixel_invA, Aberrations())
+    return EngineState(object=initial_object(grid.shape), probe=probe,
+                       positions_A=state.positions_A, object_origin_A=grid.origin_A,
+                       pixel_size_A=pixel_A)
+
+
 def _time_iteration(plan, state, seed: int) -> tuple[float, float]:
     """(wall, CPU) seconds of one pass with object, probe and GD position updates."""
     rng = np.random.default_rng(seed)
@@ -100,12 +115,14 @@ def _time_floor(plan, state, seed: int) -> tuple[float, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3, help="timed iterations per case")
+    parser.add_argument("--upsample", type=int, default=1, help="engine.upsample")
     args = parser.parse_args()
     worst = 0.0
     for name, scan, k in CASES:
         patterns, state = _dataset(scan, k, np.random.default_rng(0))
         n = patterns.shape[0]
-        plan = EpiePlan(patterns, EngineConfig())
+        plan = EpiePlan(patterns, EngineConfig(upsample=args.upsample))
+        state = _upsampled(state, args.upsample)
         del patterns
         _time_iteration(plan, state, 0)  # warm-up: buffers, FFT plans
         _time_floor(plan, state, 0)
@@ -118,7 +135,8 @@ def main() -> None:
         ratio = t_it / t_floor
         worst = max(worst, ratio)
         print(
-            f"{name}: {n} positions, {t_it:.3f} s/iteration ({t_it / n * 1e6:.1f} µs/position), "
+            f"{name} (upsample {args.upsample}, windows {plan.window_px}^2): {n} positions, "
+            f"{t_it:.3f} s/iteration ({t_it / n * 1e6:.1f} µs/position), "
             f"FFT floor {t_floor:.3f} s ({t_floor / n * 1e6:.1f} µs/position), ratio {ratio:.2f}; "
             f"CPU time {cpu_it:.3f} s vs {cpu_floor:.3f} s, ratio {cpu_it / cpu_floor:.2f}; "
             f"the engine runs 4 FFTs per position, so {ratio / 2:.2f} × its own FFT time; "

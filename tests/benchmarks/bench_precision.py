@@ -2,6 +2,7 @@
 reconstructions of the shared multislice MoS2 dataset.
 
     python tests/benchmarks/bench_precision.py [--A 50 --B 650 --C 800 --final 50] [--margin 0.5]
+        [--upsample 2]
 
 Each mode reconstructs ``mos2_df0A_32x32_h_mixture.h5`` from the nominal raster; the precision
 analysis runs on the final object phase inside the box of the final scan positions shrunk by
@@ -36,6 +37,7 @@ def main(argv=None) -> int:
     parser.add_argument("--margin", type=float, default=0.5,
                         help="shrink the analysed box inside the scan by this much, Å")
     parser.add_argument("--modes", default=",".join(MODES), help="comma-separated modes")
+    parser.add_argument("--upsample", type=int, default=1, help="engine.upsample of every run")
     args = parser.parse_args(argv)
     path = SHARED / DATASET
     if not path.exists():
@@ -46,14 +48,16 @@ def main(argv=None) -> int:
     base = json.loads(example.model_dump_json())
     schedule = {"A": args.A, "B": args.B, "C": args.C, "final": args.final}
     truth = dataset.positions_true_A
+    nominal = rms_error_A(dataset.positions_nominal_A, truth)
     print(f"{DATASET} schedule {schedule} calibration={args.calibration} "
-          f"margin={args.margin} Å nominal_A={rms_error_A(dataset.positions_nominal_A, truth):.4f}")
+          f"upsample={args.upsample} margin={args.margin} Å nominal_A={nominal:.4f}")
     print(f"{'mode':<6} {'residual_A':>10} {'columns':>7} {'dist_mean_pm':>12} "
           f"{'dist_std_pm':>11} {'angle_mean':>10} {'angle_std':>9} {'disp_rms_pm':>11} "
           f"{'seconds':>8}")
     for mode in args.modes.split(","):
         started = time.perf_counter()
-        config = reconstruction_config(base, mode, schedule, calibration=args.calibration)
+        config = reconstruction_config(base, mode, schedule, calibration=args.calibration,
+                                       upsample=args.upsample)
         result = reconstruct(dataset, config)
         scan = result.positions_final_A
         options = PrecisionOptions(region_lo_A=tuple(scan.min(axis=0) + args.margin),

@@ -22,7 +22,7 @@ import pytest
 
 from icgd_core.config import DataConfig
 from icgd_core.io import load_dataset, write_simulation_h5
-from icgd_core.simulate import ErrorCase, SimulationParams, simulate
+from icgd_core.simulate import CrystalParams, ErrorCase, SimulationParams, simulate
 
 # shared/ lies beside the checkout (for developers and CI alike)
 SHARED_DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
@@ -39,14 +39,22 @@ def make_simulation():
         detector_px=48,
         dose=None,
         seed=0,
+        oversample=1,
+        column_sigma_A=None,
     ):
-        key = (ErrorCase(case), tuple(scan_shape), detector_px, dose, seed)
+        key = (ErrorCase(case), tuple(scan_shape), detector_px, dose, seed, oversample,
+               column_sigma_A)
         if key not in cache:
+            crystal = CrystalParams() if column_sigma_A is None else CrystalParams(
+                column_sigma_A=column_sigma_A
+            )
             params = SimulationParams(
                 scan_shape=tuple(scan_shape),
                 detector_px=detector_px,
                 detector_pixel_mrad=1.8975 * 64 / detector_px,
                 dose_e_per_A2=dose,
+                oversample=oversample,
+                crystal=crystal,
             )
             cache[key] = simulate(key[0], params, np.random.default_rng(seed))
         return cache[key]

@@ -80,6 +80,21 @@ def test_geometry_of_the_bundled_experiment():
     geometry = check_geometry(example_config(), (64, 64))
     assert geometry.pixel_size_A == pytest.approx(0.343848, rel=1e-5)
     assert geometry.aperture_radius_px == pytest.approx(30 / 1.8975, rel=1e-9)
+    assert geometry.window_px == geometry.detector_px == 64
+
+
+def test_upsampled_geometry_keeps_the_window_in_angstrom():
+    data = _base()
+    data["engine"]["upsample"] = 2
+    geometry = check_geometry(ReconstructionConfig.model_validate(data), (64, 64))
+    assert (geometry.window_px, geometry.detector_px) == (128, 64)
+    assert geometry.pixel_size_A == pytest.approx(0.343848 / 2, rel=1e-5)
+    assert geometry.window_px * geometry.pixel_size_A == pytest.approx(22.006, rel=1e-4)
+    assert geometry.aperture_radius_px == pytest.approx(30 / 1.8975, rel=1e-9)  # detector px
+    for bad in (0, 5, 1.5):
+        data["engine"]["upsample"] = bad
+        with pytest.raises(ValidationError, match="upsample"):
+            ReconstructionConfig.model_validate(data)
 
 
 def test_probe_larger_than_window_is_rejected():

@@ -75,10 +75,15 @@ def _sparse_problem(seed: int = 0, step_px: float = 14.0, n_side: int = 5):
 
 def _reference_pass(state: EngineState, amplitudes, batches, alpha, beta, *, update_object,
                     update_probe):
-    """Plain float64 ePIE + EQ5 sums, one position at a time within each batch."""
+    """Plain float64 ePIE + EQ5 sums, one position at a time within each batch.
+
+    ``amplitudes`` may cover fewer frequencies than the window (an upsampled model): the
+    modulus constraint then acts on those only and the rest of ``Ψ`` is kept.
+    """
     obj = state.object.astype(np.complex128)
     probe = state.probe.astype(np.complex128)
     k = probe.shape[0]
+    amplitudes, measured = _embed(amplitudes, k)
     c = (state.positions_A - state.object_origin_A) / state.pixel_size_A
     starts = np.floor(c).astype(int) - k // 2
     frac = c - np.floor(c)
@@ -94,8 +99,10 @@ def _reference_pass(state: EngineState, amplitudes, batches, alpha, beta, *, upd
             shifted = fourier_shift(probe, tuple(frac[i]))
             psi = shifted * patch
             big_psi = np.fft.fft2(psi, norm="ortho")
-            error += np.sum((np.abs(big_psi) - amplitudes[i]) ** 2)
-            chi = np.fft.ifft2(amplitudes[i] * np.exp(1j * np.angle(big_psi)), norm="ortho") - psi
+            error += np.sum(((np.abs(big_psi) - amplitudes[i]) ** 2)[measured])
+            constrained = np.where(measured, amplitudes[i] * np.exp(1j * np.angle(big_psi)),
+                                   big_psi)
+            chi = np.fft.ifft2(constrained, norm="ortho") - psi
             halo = obj[y - 1 : y + k + 1, x - 1 : x + k + 1]
             for axis, derivative in enumerate(
                 ((halo[2:, 1:-1] - halo[:-2, 1:-1]) / 2, (halo[1:-1, 2:] - halo[1:-1, :-2]) / 2)
@@ -113,6 +120,18 @@ def _reference_pass(state: EngineState, amplitudes, batches, alpha, beta, *, upd
         if update_probe:
             probe += probe_update
     return obj, probe, error / np.sum(amplitudes**2), num, den
+
+
+def _embed(amplitudes: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Detector amplitudes ``(N, K_d, K_d)`` (FFT order) placed in a ``k × k`` window by
+    frequency, and the mask of the measured frequencies."""
+    kd = amplitudes.shape[-1]
+    freq = np.round(np.fft.fftfreq(kd) * kd).astype(int) % k
+    full = np.zeros((*amplitudes.shape[:-2], k, k))
+    full[..., freq[:, None], freq[None, :]] = amplitudes
+    measured = np.zeros((k, k), bool)
+    measured[freq[:, None], freq[None, :]] = True
+    return full, measured
 
 
 @pytest.fixture(scope="module")
@@ -481,3 +500,125 @@ def test_state_must_fit_the_plan(sparse):
                        position_step=None)
     with pytest.raises(ValueError, match=r"EngineState\.positions_A"):
         dataclasses.replace(start, positions_A=np.full((3, 2), np.nan))
+
+
+# -- the upsampled model (engine.upsample) ------------------------------------------------------
+
+
+def _band_limited_problem(upsample: int):
+    """A sum of plane waves whose frequencies are whole multiples of the window's Δk, under an
+    8-pixel aperture: the exit wave is periodic and band-limited inside the detector, so its
+    samples on either grid give its spectrum exactly. Returns (patterns, state on the grid
+    ``upsample`` times finer)."""
+    rng = np.random.default_rng(5)
+    window_A = K_SMALL * PIXEL_A
+    pixel_invA = 1.0 / window_A
+    semiangle = 8.0 * pixel_invA * wavelength_A(80e3) * 1e3
+    waves = [(1.0, (0, 0)), (0.3, (3, 5)), (0.2j, (-6, 2)), (0.15, (4, -7))]
+
+    def transmission(points):
+        phase = 2j * np.pi / window_A
+        return sum(a * np.exp(phase * (f[0] * points[..., 0] + f[1] * points[..., 1]))
+                   for a, f in waves)
+
+    def on_grid(grid, pixel):
+        iy, ix = np.meshgrid(*(np.arange(n) for n in grid.shape), indexing="ij")
+        return transmission(np.stack([iy, ix], -1) * pixel + grid.origin_A).astype(np.complex64)
+
+    iy, ix = np.meshgrid(np.arange(4), np.arange(4), indexing="ij")
+    positions = np.stack([iy.ravel(), ix.ravel()], axis=1) * 9.0 * PIXEL_A
+    positions += rng.uniform(-0.5, 0.5, positions.shape) * PIXEL_A
+    probe = make_probe(K_SMALL, 80e3, semiangle, pixel_invA, Aberrations(), total_intensity=1.0)
+    grid = object_grid(positions, PIXEL_A, K_SMALL, margin_px=3)
+    truth = on_grid(grid, PIXEL_A)
+    win = windows(positions, grid.origin_A, PIXEL_A, K_SMALL)
+    patterns = np.stack([
+        np.abs(np.fft.fft2(fourier_shift(probe, tuple(f)) * truth[y : y + K_SMALL, x : x + K_SMALL],
+                           norm="ortho")) ** 2
+        for (y, x), f in zip(win.starts, win.fractions, strict=True)
+    ]).astype(np.float32)
+    k, pixel = K_SMALL * upsample, PIXEL_A / upsample
+    fine = object_grid(positions, pixel, k, margin_px=3)
+    state = EngineState(on_grid(fine, pixel),
+                        make_probe(k, 80e3, semiangle, pixel_invA, Aberrations(),
+                                   total_intensity=1.0),
+                        positions, fine.origin_A, pixel)
+    return patterns, state
+
+
+@pytest.mark.parametrize("upsample", [1, 2, 3])
+def test_upsampled_model_reproduces_band_limited_data(upsample):
+    patterns, state = _band_limited_problem(upsample)
+    plan = EpiePlan(patterns, EngineConfig(upsample=upsample))
+    assert plan.window_px == K_SMALL * upsample
+    assert plan.detector_px == K_SMALL
+
+    def error(s):
+        return epie_iteration(plan, s, rng=np.random.default_rng(0), update_object=False,
+                              update_probe=False, position_step=None).error
+
+    assert error(state) < 1e-10  # only the float32 round-off of the data
+    moved = dataclasses.replace(state, positions_A=state.positions_A + 0.3 * PIXEL_A)
+    assert error(moved) > 1e-4  # the check can fail
+
+
+def _upsampled_sparse_problem():
+    """The sparse problem's detector data, and a start state on a twice finer grid whose
+    windows (2 K pixels) still fall into many-position batches."""
+    patterns, coarse, _ = _sparse_problem(step_px=40.0, n_side=4)
+    k, pixel = 2 * K_SMALL, PIXEL_A / 2
+    pixel_invA = 1.0 / (K_SMALL * PIXEL_A)
+    semiangle = 8.0 * pixel_invA * wavelength_A(80e3) * 1e3
+    grid = object_grid(coarse.positions_A, pixel, k, margin_px=3)
+    rng = np.random.default_rng(8)
+    phase = np.fft.ifft2(np.fft.fft2(rng.normal(size=grid.shape)) * np.exp(-0.5 * (np.hypot(
+        *np.meshgrid(*(np.fft.fftfreq(n) for n in grid.shape), indexing="ij")) / 0.04) ** 2)).real
+    obj = np.exp(0.4j * phase / phase.std()).astype(np.complex64)
+    probe = make_probe(k, 80e3, semiangle, pixel_invA, Aberrations(C10_A=-40.0),
+                       total_intensity=1.0)
+    return patterns, EngineState(obj, probe, coarse.positions_A, grid.origin_A, pixel)
+
+
+@pytest.mark.parametrize("batched", [True, False], ids=["batched", "one-by-one"])
+def test_upsampled_pass_matches_the_reference(batched):
+    patterns, state = _upsampled_sparse_problem()
+    plan = EpiePlan(patterns, EngineConfig(upsample=2))
+    rng = np.random.default_rng(3)
+    k = plan.window_px
+    starts = windows(state.positions_A, state.object_origin_A, state.pixel_size_A, k).starts
+    batches = make_batches(starts, k + HALO_PX, rng)
+    if batched:
+        assert max(b.size for b in batches) > 1
+    else:
+        batches = [np.array([i]) for b in batches for i in b]
+    result = epie_iteration(plan, state, rng=rng, update_object=True, update_probe=True,
+                            position_step=PositionsConfig(max_step_px=None), batches=batches)
+    obj, probe, error, num, den = _reference_pass(
+        state, np.sqrt(patterns.astype(np.float64)), batches, plan.alpha, plan.beta,
+        update_object=True, update_probe=True,
+    )
+    assert np.max(np.abs(result.state.object - obj)) < 1e-4 * np.max(np.abs(obj - state.object))
+    assert np.max(np.abs(result.state.probe - probe)) < 1e-4 * np.max(np.abs(probe - state.probe))
+    assert result.error == pytest.approx(error, rel=1e-5)
+    expected = gd_step(num, den, PositionsConfig(max_step_px=None)) * state.pixel_size_A
+    np.testing.assert_allclose(result.shifts_A, expected, rtol=1e-3,
+                               atol=1e-4 * np.abs(expected).max())
+
+
+def test_upsampled_initial_state_and_geometry():
+    patterns, state = _band_limited_problem(2)
+    exp = ExperimentConfig(energy_eV=80e3, semiangle_mrad=20.0,
+                           detector_pixel_invA=1 / (K_SMALL * PIXEL_A), scan_step_A=0.5)
+    start = initial_state(patterns, state.positions_A, PIXEL_A / 2, exp, DataConfig(),
+                          upsample=2)
+    assert start.probe.shape == (2 * K_SMALL, 2 * K_SMALL)
+    assert start.pixel_size_A == PIXEL_A / 2
+    # The same aperture on the same Δk: the coarse probe's spectrum, zero-padded.
+    coarse = initial_state(patterns, state.positions_A, PIXEL_A, exp, DataConfig())
+    spectrum_fine = np.fft.fft2(start.probe, norm="ortho")
+    spectrum_coarse = np.fft.fft2(coarse.probe, norm="ortho")
+    freq = np.round(np.fft.fftfreq(K_SMALL) * K_SMALL).astype(int) % (2 * K_SMALL)
+    np.testing.assert_allclose(np.abs(spectrum_fine[freq[:, None], freq[None, :]]),
+                               np.abs(spectrum_coarse), atol=1e-6)
+    with pytest.raises(ValueError, match="upsample"):
+        initial_state(patterns, state.positions_A, PIXEL_A, exp, DataConfig(), upsample=0)

@@ -1,7 +1,9 @@
 """The simulator: error fields of the requested classes and magnitudes, physics of the patterns."""
 
 import dataclasses
+import json
 
+import h5py
 import numpy as np
 import pytest
 
@@ -276,6 +278,33 @@ def test_to_config_matches_the_experiment(sim_compress_16):
     assert geometry.pixel_size_A == pytest.approx(sim.pixel_size_A)
 
 
+def _lost_fraction(oversample, column_sigma_A):
+    params = SimulationParams(scan_shape=(4, 4), detector_px=48,
+                              detector_pixel_mrad=1.8975 * 64 / 48, oversample=oversample,
+                              crystal=CrystalParams(column_sigma_A=column_sigma_A))
+    sim = simulate(ErrorCase.NONE, params, np.random.default_rng(0))
+    assert sim.patterns.shape == (4, 4, 48, 48)
+    return sim, 1.0 - sim.patterns.sum(axis=(2, 3), dtype=np.float64)
+
+
+def test_oversampled_detector_loses_what_scatters_beyond_its_edge():
+    # One window per detector: every scattered electron is aliased back in, nothing is lost.
+    _, lost = _lost_fraction(1, 0.15)
+    np.testing.assert_allclose(lost, 0.0, atol=1e-5)
+    # A sharp column (σ 0.15 Å) scatters beyond the 1.45 1/Å detector edge (its spectrum
+    # exp(−2π²σ²k²) is still 0.4 there): a wider window loses that part, most on a column.
+    _, lost = _lost_fraction(2, 0.15)
+    assert np.all(lost > -1e-5)
+    assert lost.max() > 2e-3
+    # A smooth column (σ 0.4 Å, spectrum 10⁻³ at the edge) loses next to nothing, and the
+    # patterns are those of the plain window but for what that window aliases back in (its
+    # outer dark field, 10⁻⁶ against a 3·10⁻³ peak).
+    wide, lost = _lost_fraction(2, 0.4)
+    np.testing.assert_allclose(lost, 0.0, atol=1e-4)
+    plain, _ = _lost_fraction(1, 0.4)
+    np.testing.assert_allclose(wide.patterns, plain.patterns, atol=2e-3 * plain.patterns.max())
+
+
 def test_impossible_simulations_are_refused():
     with pytest.raises(ConfigError, match="semiangle"):  # a 15.8 px disc on a 16 px detector
         simulate(ErrorCase.NONE, SimulationParams(detector_px=16), np.random.default_rng(0))
@@ -283,6 +312,8 @@ def test_impossible_simulations_are_refused():
         SimulationParams(dose_e_per_A2=0.0)
     with pytest.raises(ValueError, match="scan_shape"):
         SimulationParams(scan_shape=(0, 4))
+    with pytest.raises(ValueError, match="oversample"):
+        SimulationParams(oversample=0)
     with pytest.raises(dataclasses.FrozenInstanceError):
         SimulationParams().scan_step_A = 1.0
 
@@ -323,6 +354,26 @@ def test_cli_writes_a_loadable_file(tmp_path, capsys):
         np.fft.fftshift(ds.patterns, axes=(1, 2)), expected.patterns.reshape(36, 64, 64)
     )
     np.testing.assert_allclose(ds.positions_true_A, expected.positions_true_A)
+
+
+def test_cli_writes_sharp_oversampled_data(tmp_path):
+    out = tmp_path / "sharp.h5"
+    args = ["simulate", "--case", "none", "--out", str(out), "--scan", "3",
+            "--column-sigma", "0.15", "--oversample", "2"]
+    assert main(args) == 0
+    expected = simulate(
+        ErrorCase.NONE,
+        SimulationParams(scan_shape=(3, 3), oversample=2,
+                         crystal=CrystalParams(column_sigma_A=0.15)),
+        np.random.default_rng(0),
+    )
+    ds = load_dataset(out, DataConfig(), expected.params.experiment())
+    np.testing.assert_array_equal(
+        np.fft.fftshift(ds.patterns, axes=(1, 2)), expected.patterns.reshape(9, 64, 64)
+    )
+    with h5py.File(out) as f:
+        assert f.attrs["oversample"] == 2
+        assert json.loads(f.attrs["crystal_json"])["column_sigma_A"] == 0.15
 
 
 def test_cli_rejects_bad_arguments(tmp_path):
