@@ -235,9 +235,10 @@ class EngineConfig(_Strict):
     upsample: Annotated[int, Field(ge=1, le=4)] = 1
     """Object grid this many times finer than the detector defines (``1 / (K Δk)``); the model's
     diffraction window grows to ``upsample × K`` and the frequencies beyond the detector are left
-    free. 2 for sharp atomic potentials, whose scattering beyond the detector edge a coarse grid
-    cannot hold (it biases the positions by 0.05–0.2 Å); costs about ``upsample²`` in time;
-    [1, 4]."""
+    free. 2 for sharp atomic potentials at high counts, whose scattering beyond the detector
+    edge a coarse grid cannot hold (it biases the positions by 0.05–0.2 Å); at low dose (~10⁴
+    electrons per position) the free frequencies fit noise and 1 is better. Costs about
+    ``upsample²`` in time; [1, 4]."""
     device: Device = Device.CPU
     """``cpu`` (NumPy/SciPy) or ``gpu`` (needs the ``gpu`` extra)."""
     workers: Annotated[int, Field(ge=1, le=256)] | None = None
