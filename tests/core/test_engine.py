@@ -255,10 +255,16 @@ def test_dense_scan_gives_one_position_per_batch_in_random_order():
 @pytest.mark.parametrize("batched", [True, False], ids=["batched", "one-per-batch"])
 def test_pass_matches_the_reference(sparse, batched):
     patterns, start, truth, plan = sparse
-    rng = np.random.default_rng(2)
     state = dataclasses.replace(start, object=(0.5 * truth + 0.5).astype(np.complex64))
-    starts = windows(state.positions_A, state.object_origin_A, PIXEL_A, K_SMALL).starts
-    batches = make_batches(starts, K_SMALL + HALO_PX, rng)
+    _check_pass_against_the_reference(patterns, state, plan, batched, seed=2)
+
+
+def _check_pass_against_the_reference(patterns, state, plan, batched: bool, *, seed: int):
+    """One engine pass (object, probe, GD sums) equals the float64 reference pass."""
+    rng = np.random.default_rng(seed)
+    k = plan.window_px
+    starts = windows(state.positions_A, state.object_origin_A, state.pixel_size_A, k).starts
+    batches = make_batches(starts, k + HALO_PX, rng)
     if batched:
         assert max(b.size for b in batches) > 1
     else:
@@ -275,7 +281,7 @@ def test_pass_matches_the_reference(sparse, batched):
     assert np.max(np.abs(result.state.object - obj)) < 1e-4 * object_change
     assert np.max(np.abs(result.state.probe - probe)) < 1e-4 * probe_change
     assert result.error == pytest.approx(error, rel=1e-5)
-    expected = gd_step(num, den, PositionsConfig(max_step_px=None)) * PIXEL_A
+    expected = gd_step(num, den, PositionsConfig(max_step_px=None)) * state.pixel_size_A
     np.testing.assert_allclose(result.shifts_A, expected, rtol=1e-3,
                                atol=1e-4 * np.abs(expected).max())
 
@@ -579,30 +585,11 @@ def _upsampled_sparse_problem():
     return patterns, EngineState(obj, probe, coarse.positions_A, grid.origin_A, pixel)
 
 
-@pytest.mark.parametrize("batched", [True, False], ids=["batched", "one-by-one"])
+@pytest.mark.parametrize("batched", [True, False], ids=["batched", "one-per-batch"])
 def test_upsampled_pass_matches_the_reference(batched):
     patterns, state = _upsampled_sparse_problem()
     plan = EpiePlan(patterns, EngineConfig(upsample=2))
-    rng = np.random.default_rng(3)
-    k = plan.window_px
-    starts = windows(state.positions_A, state.object_origin_A, state.pixel_size_A, k).starts
-    batches = make_batches(starts, k + HALO_PX, rng)
-    if batched:
-        assert max(b.size for b in batches) > 1
-    else:
-        batches = [np.array([i]) for b in batches for i in b]
-    result = epie_iteration(plan, state, rng=rng, update_object=True, update_probe=True,
-                            position_step=PositionsConfig(max_step_px=None), batches=batches)
-    obj, probe, error, num, den = _reference_pass(
-        state, np.sqrt(patterns.astype(np.float64)), batches, plan.alpha, plan.beta,
-        update_object=True, update_probe=True,
-    )
-    assert np.max(np.abs(result.state.object - obj)) < 1e-4 * np.max(np.abs(obj - state.object))
-    assert np.max(np.abs(result.state.probe - probe)) < 1e-4 * np.max(np.abs(probe - state.probe))
-    assert result.error == pytest.approx(error, rel=1e-5)
-    expected = gd_step(num, den, PositionsConfig(max_step_px=None)) * state.pixel_size_A
-    np.testing.assert_allclose(result.shifts_A, expected, rtol=1e-3,
-                               atol=1e-4 * np.abs(expected).max())
+    _check_pass_against_the_reference(patterns, state, plan, batched, seed=3)
 
 
 def test_upsampled_initial_state_and_geometry():
