@@ -366,6 +366,10 @@ class _Pass:
         _fft_inplace(self.probe_hat, forward=True, workers=1)
         self.probe_input = state.probe
         self.tiny = float(np.finfo(rdt).tiny)
+        # The detector's pixels in the window (an upsampled model), as an index of its last two
+        # axes; none when the window is the detector.
+        index = plan.measured_index
+        self.measured = None if plan.upsample == 1 else (..., index[:, None], index[None, :])
         # ePIE's object step α / max|P|², with the probe's peak at the start of the pass.
         self.object_step = plan.alpha / max(float(np.max(np.abs(state.probe))) ** 2, self.tiny)
         n = plan.n_positions
@@ -390,18 +394,14 @@ class _Pass:
         ``residual`` itself, or (upsampling) the window-sized factor, zero off the detector.
         """
         plan = self.plan
-        index = plan.measured_index
-        whole = plan.upsample == 1
-        if whole:
-            np.abs(wave, out=modulus)
-        else:
-            np.abs(wave[..., index[:, None], index[None, :]], out=modulus)
+        measured = self.measured
+        np.abs(wave if measured is None else wave[measured], out=modulus)
         np.subtract(amplitude, modulus, out=residual)  # √I − |Ψ|
         self.residual_sum += float(np.vdot(residual, residual))
         modulus_factor(amplitude, modulus, residual, model=plan.noise_model,
                        modulus_floor=plan.modulus_floor, intensity_floor=plan.intensity_floor)
-        if not whole:
-            factor[..., index[:, None], index[None, :]] = residual
+        if measured is not None:
+            factor[measured] = residual
         wave *= factor
 
     def single(self, i: int) -> None:

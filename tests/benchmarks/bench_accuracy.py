@@ -56,6 +56,21 @@ def reconstruction_config(base: dict, mode: str, schedule: dict, *, calibration:
     return ReconstructionConfig.model_validate(data)
 
 
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """The schedule (paper defaults), ``--calibration`` and ``--upsample`` of every benchmark."""
+    parser.add_argument("--A", type=int, default=50)
+    parser.add_argument("--B", type=int, default=650)
+    parser.add_argument("--C", type=int, default=800)
+    parser.add_argument("--final", type=int, default=50)
+    parser.add_argument("--calibration", action="store_true", help="run stage 0 as well")
+    parser.add_argument("--upsample", type=int, default=1, help="engine.upsample of every run")
+
+
+def schedule_of(args: argparse.Namespace) -> dict:
+    """The schedule section from :func:`add_run_arguments`' options."""
+    return {"A": args.A, "B": args.B, "C": args.C, "final": args.final}
+
+
 def _cases(scan: int, detector_px: int, doses: tuple[float, ...], *,
            column_sigma_A: float | None, oversample: int):
     crystal = CrystalParams() if column_sigma_A is None else CrystalParams(
@@ -88,11 +103,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scan", type=int, default=32)
     parser.add_argument("--detector", type=int, default=64)
-    parser.add_argument("--A", type=int, default=50)
-    parser.add_argument("--B", type=int, default=650)
-    parser.add_argument("--C", type=int, default=800)
-    parser.add_argument("--final", type=int, default=50)
-    parser.add_argument("--calibration", action="store_true", help="run stage 0 as well")
+    add_run_arguments(parser)
     parser.add_argument("--only", default=None, help="comma-separated case names")
     parser.add_argument("--low-frequencies", default="stage3", choices=("stage2", "stage3"),
                         help="hpf.low_frequencies of the iCGD runs")
@@ -105,9 +116,8 @@ def main(argv=None) -> int:
                         help="simulated column width σ, Å (default: the simulator's)")
     parser.add_argument("--oversample", type=int, default=1,
                         help="simulated exit waves this many times finer than the detector")
-    parser.add_argument("--upsample", type=int, default=1, help="engine.upsample of every run")
     args = parser.parse_args(argv)
-    schedule = {"A": args.A, "B": args.B, "C": args.C, "final": args.final}
+    schedule = schedule_of(args)
     print(f"schedule {schedule} calibration={args.calibration} "
           f"low_frequencies={args.low_frequencies} noise_model={args.noise_model} "
           f"column_sigma={args.column_sigma} oversample={args.oversample} "

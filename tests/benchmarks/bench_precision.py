@@ -17,7 +17,14 @@ import json
 import sys
 import time
 
-from bench_accuracy import MODES, SHARED, reconstruction_config, rms_error_A
+from bench_accuracy import (
+    MODES,
+    SHARED,
+    add_run_arguments,
+    reconstruction_config,
+    rms_error_A,
+    schedule_of,
+)
 
 from icgd_core.analysis import PrecisionOptions, precision_analysis, weak_phase_rad
 from icgd_core.config import example_config
@@ -29,15 +36,10 @@ DATASET = "mos2_df0A_32x32_h_mixture.h5"
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--A", type=int, default=50)
-    parser.add_argument("--B", type=int, default=650)
-    parser.add_argument("--C", type=int, default=800)
-    parser.add_argument("--final", type=int, default=50)
-    parser.add_argument("--calibration", action="store_true", help="run stage 0 as well")
+    add_run_arguments(parser)
     parser.add_argument("--margin", type=float, default=0.5,
                         help="shrink the analysed box inside the scan by this much, Å")
     parser.add_argument("--modes", default=",".join(MODES), help="comma-separated modes")
-    parser.add_argument("--upsample", type=int, default=1, help="engine.upsample of every run")
     args = parser.parse_args(argv)
     path = SHARED / DATASET
     if not path.exists():
@@ -46,7 +48,7 @@ def main(argv=None) -> int:
     example = example_config()
     dataset = load_dataset(path, example.data, example.experiment)
     base = json.loads(example.model_dump_json())
-    schedule = {"A": args.A, "B": args.B, "C": args.C, "final": args.final}
+    schedule = schedule_of(args)
     truth = dataset.positions_true_A
     nominal = rms_error_A(dataset.positions_nominal_A, truth)
     print(f"{DATASET} schedule {schedule} calibration={args.calibration} "

@@ -57,7 +57,7 @@ def rms_error_A(positions_A, truth_A) -> float:
 @pytest.fixture(scope="module")
 def runs(make_simulation):
     """Residuals per mode for (specimen, case), computed once on first use."""
-    cache: dict[tuple[Specimen, ErrorCase, tuple[str, ...]], dict[str, float]] = {}
+    cache: dict[tuple[Specimen, ErrorCase, tuple[str, ...], int], dict[str, float]] = {}
 
     def get(specimen: Specimen, case: ErrorCase, modes=("gd", "icgd"), upsample=None):
         upsample = specimen.upsample if upsample is None else upsample
