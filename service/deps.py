@@ -5,6 +5,7 @@ that the event loop never waits on the database or the disk.
 """
 
 from collections.abc import Callable
+from datetime import datetime
 from functools import partial
 from typing import Annotated, Any, TypeVar
 
@@ -14,7 +15,7 @@ from fastapi import Depends, Request
 from service.layout import Layout
 from service.problems import Problem
 from service.settings import Settings, get_settings, is_loopback
-from worker.store import JobStore
+from worker.store import JobStore, TokenStatus
 
 __all__ = ["CurrentUser", "LayoutDep", "SettingsDep", "StoreDep", "current_user", "off_loop"]
 
@@ -44,13 +45,24 @@ _HOW_TO_AUTH = (
     "send 'Authorization: Bearer <token>'; an administrator creates tokens with "
     "'icgd token create --user NAME'"
 )
+_NEW_TOKEN = (
+    "ask an administrator for a new one ('icgd token create --user NAME [--expires-in DAYS]') "
+    "and send it as 'Authorization: Bearer <token>'"
+)
+
+
+def _when(moment: datetime | None) -> str:
+    return "an unknown date" if moment is None else f"{moment:%Y-%m-%d %H:%M} UTC"
 
 
 async def current_user(request: Request, store: StoreDep, settings: SettingsDep) -> str:
     """The user a request acts for: the owner of its bearer token, or the open-mode user.
 
-    Open mode (no token sent) is granted only while the store holds no token at all, the
-    settings allow it, the server is bound to loopback and the client is on loopback.
+    Open mode (no token sent) is granted only while the store holds no token at all (revoked
+    and expired ones count: a server that had tokens never falls back to open mode), the
+    settings allow it, the server is bound to loopback and the client is on loopback. Revoked
+    and expired tokens are refused at once (401, saying why); the store records each token's
+    last use at most about once a minute.
     """
     auth = request.headers.get("authorization")
     if auth is not None:
@@ -59,10 +71,18 @@ async def current_user(request: Request, store: StoreDep, settings: SettingsDep)
             raise _unauthorized(
                 f"the Authorization header must be 'Bearer <token>'; {_HOW_TO_AUTH}"
             )
-        user = await off_loop(store.user_for_token, token.strip())
-        if user is None:
+        info = await off_loop(store.authenticate, token.strip())
+        if info is None:
             raise _unauthorized(f"the bearer token is not known; {_HOW_TO_AUTH}")
-        return user
+        if info.status is TokenStatus.REVOKED:
+            raise _unauthorized(
+                f"the bearer token {info.id} was revoked on {_when(info.revoked)}; {_NEW_TOKEN}"
+            )
+        if info.status is TokenStatus.EXPIRED:
+            raise _unauthorized(
+                f"the bearer token {info.id} expired on {_when(info.expires)}; {_NEW_TOKEN}"
+            )
+        return info.user
     client = request.client.host if request.client else ""
     if (
         settings.open_mode

@@ -1,6 +1,7 @@
 """The client on a server with API tokens: bearer auth everywhere, zarr over HTTP included."""
 
 import subprocess
+import time
 
 import httpx
 import numpy as np
@@ -11,12 +12,17 @@ from _serve import icgd_command, start_serve
 from icgd.client import Client, NotFound, Unauthorized
 
 
-def _token(storage, user: str) -> str:
-    out = subprocess.run(
-        icgd_command("token", "create", "--user", user, "--storage", str(storage)),
-        capture_output=True, text=True, check=True,
+def _token_cli(storage, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        icgd_command("token", *args, "--storage", str(storage)),
+        capture_output=True,
+        text=True,
+        check=True,
     )
-    return out.stdout.strip().splitlines()[-1]
+
+
+def _token(storage, user: str, *args: str) -> str:
+    return _token_cli(storage, "create", "--user", user, *args).stdout.strip().splitlines()[-1]
 
 
 @pytest.fixture(scope="module")
@@ -64,3 +70,30 @@ def test_job_pages_ask_for_a_token_in_plain_html(token_server):
     assert response.headers["content-type"].startswith("text/html")
     assert "Sign-in needed" in response.text
     assert "Bearer" in response.text
+
+
+def test_revoked_and_expired_tokens_are_refused_with_the_reason(token_server, tmp_path):
+    server, _ = token_server
+    short = _token(server.storage, "carol", "--expires-in", "0.00001")  # 0.864 s
+    kept = _token(server.storage, "dave")
+    options = client_options(tmp_path / "uploads.json")
+    with Client(server.url, kept, options=options) as dave:
+        assert list(dave.jobs()) == []
+        listed = _token_cli(server.storage, "list", "--user", "dave").stdout.splitlines()
+        token_id = listed[1].split()[0]
+        _token_cli(server.storage, "revoke", token_id)
+        with pytest.raises(Unauthorized) as caught:  # the very next request
+            dave.jobs()
+    assert f"token {token_id} was revoked" in caught.value.detail
+    time.sleep(1.0)
+    with Client(server.url, short, options=options) as carol, pytest.raises(Unauthorized) as caught:
+        carol.jobs()
+    assert "expired on" in caught.value.detail
+    assert "icgd token create" in caught.value.detail
+    listed = _token_cli(server.storage, "list").stdout
+    assert {line.split()[1]: line.split()[5] for line in listed.splitlines()[1:]} == {
+        "alice": "live",
+        "bob": "live",
+        "carol": "expired",
+        "dave": "revoked",
+    }

@@ -3,7 +3,9 @@ to another user, and the open mode only on loopback."""
 
 from __future__ import annotations
 
+import hashlib
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -122,3 +124,103 @@ def test_token_cli_prints_a_working_token(tmp_path):
     bad = _token_create(storage, "a b")
     assert bad.returncode == 2
     assert "--user" in bad.stderr
+
+
+def _token_cli(storage: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    """``icgd token ARGS --storage STORAGE`` in a subprocess."""
+    return subprocess.run(
+        icgd_command("token", *args, "--storage", str(storage)), capture_output=True, text=True
+    )
+
+
+def test_a_revoked_token_is_refused_on_the_next_request(authed, tokens):
+    with authed.client(tokens["alice"]) as alice:
+        assert alice.get("/v1/jobs").status_code == 200
+        authed.store.revoke_token(authed.store.token_id(tokens["alice"]))
+        r = alice.get("/v1/jobs")
+    assert r.status_code == 401
+    assert r.headers["WWW-Authenticate"].startswith("Bearer")
+    detail = r.json()["detail"]
+    assert "revoked" in detail
+    assert authed.store.token_id(tokens["alice"]) in detail
+    assert "icgd token create" in detail
+    with authed.client(tokens["bob"]) as bob:  # other tokens are untouched
+        assert bob.get("/v1/jobs").status_code == 200
+
+
+def test_an_expired_token_is_refused_saying_so(authed):
+    token = authed.store.create_token("carol", expires_in_s=0.5)
+    with authed.client(token) as carol:
+        assert carol.get("/v1/jobs").status_code == 200
+        time.sleep(0.6)
+        r = carol.get("/v1/jobs")
+    assert r.status_code == 401
+    detail = r.json()["detail"]
+    assert "expired on" in detail
+    assert "icgd token create --user NAME [--expires-in DAYS]" in detail
+
+
+def test_requests_record_the_last_use_about_once_a_minute(authed, tokens):
+    token_id = authed.store.token_id(tokens["alice"])
+
+    def last_used():
+        return next(t.last_used for t in authed.store.list_tokens() if t.id == token_id)
+
+    assert last_used() is None
+    with authed.client(tokens["alice"]) as alice:
+        assert alice.get("/v1/jobs").status_code == 200
+        first = last_used()
+        assert first is not None
+        for _ in range(3):
+            assert alice.get("/v1/jobs").status_code == 200
+    assert last_used() == first  # later requests within the minute write nothing
+    assert next(t for t in authed.store.list_tokens() if t.user == "bob").last_used is None
+
+
+def test_revoking_every_token_does_not_reopen_a_loopback_server(live):
+    with live.client() as c:
+        assert c.get("/v1/jobs").status_code == 200  # open: no token yet
+        token = live.store.create_token("carol")
+        live.store.revoke_token(live.store.token_id(token))
+        r = c.get("/v1/jobs")
+        assert r.status_code == 401
+        assert "needs a bearer token" in r.json()["detail"]
+        assert c.get("/v1/service-info").json()["auth"] == "bearer"
+
+
+def test_token_cli_lists_revokes_and_expires(tmp_path):
+    storage = tmp_path / "storage"
+    with live_server(storage, tokens={}) as server:
+        made = _token_cli(storage, "create", "--user", "erin", "--expires-in", "2")
+        assert made.returncode == 0, made.stderr
+        token = made.stdout.strip()
+        token_id = server.store.token_id(token)
+        assert token_id in made.stderr
+        assert "expires" in made.stderr
+        with server.client(token) as c:
+            assert c.get("/v1/jobs").status_code == 200
+        listed = _token_cli(storage, "list")
+        assert listed.returncode == 0, listed.stderr
+        header, row = listed.stdout.splitlines()
+        assert header.split() == ["ID", "USER", "CREATED", "EXPIRES", "LAST", "USED", "STATUS"]
+        cells = row.split()
+        assert (cells[0], cells[1], cells[-1]) == (token_id, "erin", "live")
+        assert "never" not in row  # it expires and was used
+        info = server.store.list_tokens()[0]
+        assert abs((info.expires - info.created).total_seconds() - 2 * 86400) < 1
+        assert token not in listed.stdout + listed.stderr
+        assert hashlib.sha256(token.encode()).hexdigest() not in listed.stdout
+        revoked = _token_cli(storage, "revoke", token_id)
+        assert revoked.returncode == 0, revoked.stderr
+        assert "revoked" in revoked.stdout
+        with server.client(token) as c:
+            assert c.get("/v1/jobs").status_code == 401
+        assert "revoked" in _token_cli(storage, "list", "--user", "erin").stdout
+        again = _token_cli(storage, "revoke", token_id)
+        assert (again.returncode, "already revoked" in again.stdout) == (0, True)
+    unknown = _token_cli(storage, "revoke", "000000000000")
+    assert unknown.returncode == 2
+    assert "icgd token list" in unknown.stderr
+    bad = _token_cli(storage, "create", "--user", "erin", "--expires-in", "0")
+    assert bad.returncode == 2
+    assert "--expires-in" in bad.stderr

@@ -18,6 +18,7 @@ from worker.store import (
     NotFound,
     StoreError,
     StoreUnavailable,
+    TokenStatus,
     open_store,
 )
 
@@ -444,6 +445,96 @@ def test_tokens_are_random_and_stored_hashed(store: JobStore, store_url: str, ra
     dump = repr(raw_sql(store_url, "SELECT * FROM tokens"))
     assert first not in dump
     assert second not in dump
+
+
+def test_token_ids_list_and_never_the_secret(store: JobStore, store_url: str, raw_sql) -> None:
+    before = datetime.now(UTC)
+    a1, a2, b = store.create_token("alice"), store.create_token("alice"), store.create_token("bob")
+    listed = store.list_tokens()
+    assert [t.id for t in listed] == [store.token_id(x) for x in (a1, a2, b)]  # oldest first
+    assert [t.id for t in store.list_tokens("alice")] == [store.token_id(a1), store.token_id(a2)]
+    assert store.list_tokens("nobody") == []
+    first = listed[0]
+    assert (first.user, first.expires, first.last_used, first.revoked, first.status) == (
+        "alice",
+        None,
+        None,
+        None,
+        TokenStatus.LIVE,
+    )
+    assert first.created.utcoffset() == timedelta(0)
+    assert abs(first.created - before) < timedelta(seconds=5)
+    assert first.id == hashlib.sha256(a1.encode()).hexdigest()[:12]
+    shown = repr(listed)
+    for token in (a1, a2, b):
+        assert token not in shown
+        assert hashlib.sha256(token.encode()).hexdigest() not in shown
+
+
+def test_revoked_token_is_refused_at_once_and_still_counts(store: JobStore) -> None:
+    token, other = store.create_token("alice"), store.create_token("alice")
+    assert store.authenticate(token).status is TokenStatus.LIVE
+    revoked = store.revoke_token(store.token_id(token))
+    assert revoked.status is TokenStatus.REVOKED
+    assert revoked.revoked is not None
+    assert store.user_for_token(token) is None  # the very next lookup
+    seen = store.authenticate(token)
+    assert (seen.status, seen.revoked, seen.user) == (TokenStatus.REVOKED, revoked.revoked, "alice")
+    assert store.user_for_token(other) == "alice"  # the user's other tokens still work
+    assert store.revoke_token(revoked.id).revoked == revoked.revoked  # again: no change
+    with pytest.raises(NotFound, match="icgd token list"):
+        store.revoke_token("000000000000")
+    store.revoke_token(store.token_id(other))
+    # every token revoked: the count stays, so a server that had tokens stays closed
+    assert store.count_tokens() == 2
+    assert {t.status for t in store.list_tokens()} == {TokenStatus.REVOKED}
+
+
+def test_expired_token_is_refused_and_still_counts(store: JobStore) -> None:
+    token = store.create_token("alice", expires_in_s=0.2)
+    forever = store.create_token("bob")
+    info = store.authenticate(token)
+    assert info.status is TokenStatus.LIVE
+    assert timedelta(seconds=0.1) < info.expires - info.created <= timedelta(seconds=0.2)
+    assert store.user_for_token(token) == "alice"
+    time.sleep(0.3)
+    assert store.user_for_token(token) is None
+    expired = store.authenticate(token)
+    assert (expired.status, expired.user) == (TokenStatus.EXPIRED, "alice")
+    assert expired.last_used == info.last_used  # a refused token records no use
+    assert store.user_for_token(forever) == "bob"
+    assert store.count_tokens() == 2
+    for bad in (0, -1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="expires_in_s"):
+            store.create_token("alice", expires_in_s=bad)
+
+
+def test_last_use_is_written_at_most_once_per_interval(store: JobStore, store_url, raw_sql):
+    token = store.create_token("alice")
+    token_id = store.token_id(token)
+
+    def stored_last_used():
+        return raw_sql(store_url, "SELECT last_used FROM tokens WHERE id = ?", (token_id,))[0][0]
+
+    assert stored_last_used() is None
+    first = store.authenticate(token)
+    assert first.last_used is not None
+    assert abs(first.last_used - datetime.now(UTC)) < timedelta(seconds=5)
+    written = stored_last_used()
+    time.sleep(0.05)
+    again = store.authenticate(token)  # within the minute: nothing is written
+    assert again.last_used == first.last_used
+    assert stored_last_used() == written
+    later = store.authenticate(token, touch_every_s=0.01)  # past the interval: written again
+    assert later.last_used > first.last_used
+    assert stored_last_used() != written
+    assert store.list_tokens()[0].last_used == later.last_used
+    store.user_for_token(token)  # a plain lookup records nothing
+    assert store.list_tokens()[0].last_used == later.last_used
+    store.revoke_token(token_id)
+    assert store.authenticate(token, touch_every_s=0).last_used == later.last_used
+    assert store.authenticate("icgd_unknown") is None
+    assert store.authenticate("") is None
 
 
 # -- opening ----------------------------------------------------------------------------

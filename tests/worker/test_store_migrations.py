@@ -1,4 +1,4 @@
-"""The schema is versioned: a version-1 database is upgraded on open and keeps its rows."""
+"""The schema is versioned: an older database is upgraded on open and keeps its rows."""
 
 from __future__ import annotations
 
@@ -7,18 +7,22 @@ from importlib import resources
 
 import pytest
 
-from worker.store import JobStatus, StoreUnavailable, open_store
+from worker.store import JobStatus, StoreUnavailable, TokenStatus, open_store
 
-LATEST = 2
+LATEST = 3
 
 
 def _dialect(url: str) -> str:
     return "sqlite" if url.startswith("sqlite") else "postgres"
 
 
-def _v1_sql(url: str) -> str:
+def _migration_sql(url: str, name: str) -> str:
     folder = resources.files("worker.store") / "migrations" / _dialect(url)
-    return (folder / "0001_initial.sql").read_text("utf-8")
+    return (folder / name).read_text("utf-8")
+
+
+def _v1_sql(url: str) -> str:
+    return _migration_sql(url, "0001_initial.sql")
 
 
 def _indexes(url: str, raw_sql) -> set[str]:
@@ -87,12 +91,63 @@ def test_version_1_database_is_upgraded_keeping_its_rows(store_url: str, raw_sql
         claimed = store.claim("w1", 30)  # the upgraded database works
         assert (claimed.id, claimed.status) == ("job1", JobStatus.RUNNING)
     versions = [r[0] for r in raw_sql(store_url, "SELECT version FROM schema_version")]
-    assert sorted(versions) == [1, 2]
+    assert sorted(versions) == [1, 2, 3]
     assert "jobs_status_seq" in _indexes(store_url, raw_sql)
 
 
-def test_upgraded_and_fresh_schemas_are_identical(store_url: str, raw_sql, tmp_path) -> None:
-    _make_version_1(store_url, raw_sql, "t")
+def _make_version_2(url: str, raw_sql, token: str) -> None:
+    """A database as version 2 left it: tokens without id, expiry, last use or revocation."""
+    _make_version_1(url, raw_sql, token)
+    raw_sql(url, _migration_sql(url, "0002_indexes.sql"), script=True)
+    raw_sql(url, "INSERT INTO schema_version (version) VALUES (2)")
+
+
+def test_version_2_token_keeps_working_after_the_upgrade(store_url: str, raw_sql) -> None:
+    token = "icgd_version-two-token"
+    _make_version_2(store_url, raw_sql, token)
+    with open_store(store_url) as store:
+        assert store.schema_version() == LATEST
+        assert store.user_for_token(token) == "alice"
+        info = store.authenticate(token)
+        assert info.id == hashlib.sha256(token.encode()).hexdigest()[:12] == store.token_id(token)
+        assert (info.user, info.status, info.expires, info.revoked) == (
+            "alice",
+            TokenStatus.LIVE,
+            None,
+            None,
+        )
+        assert info.created.isoformat() == "2023-11-14T22:13:20+00:00"
+        assert info.last_used is not None  # the upgraded table records use
+        assert store.list_tokens() == [info]
+        assert store.count_tokens() == 1
+        fresh = store.create_token("bob", expires_in_s=3600)  # new tokens live beside it
+        assert store.user_for_token(fresh) == "bob"
+        assert store.revoke_token(info.id).status is TokenStatus.REVOKED
+        assert store.user_for_token(token) is None
+        assert store.count_tokens() == 2
+    versions = sorted(r[0] for r in raw_sql(store_url, "SELECT version FROM schema_version"))
+    assert versions == [1, 2, 3]
+
+
+def _pg_schema(url: str, raw_sql) -> list[tuple]:
+    columns = raw_sql(
+        url,
+        "SELECT table_name, column_name, data_type, is_nullable, column_default"
+        " FROM information_schema.columns WHERE table_schema = 'public'"
+        " ORDER BY table_name, column_name",
+    )
+    indexes = raw_sql(
+        url,
+        "SELECT indexname, indexdef FROM pg_indexes WHERE schemaname = 'public' ORDER BY indexname",
+    )
+    return [*columns, *indexes]
+
+
+@pytest.mark.parametrize("start", [1, 2])
+def test_upgraded_and_fresh_schemas_are_identical(
+    store_url: str, raw_sql, tmp_path, request, start: int
+) -> None:
+    (_make_version_1 if start == 1 else _make_version_2)(store_url, raw_sql, "t")
     open_store(store_url).close()
     upgraded = _indexes(store_url, raw_sql)
     if _dialect(store_url) == "sqlite":
@@ -104,13 +159,21 @@ def test_upgraded_and_fresh_schemas_are_identical(store_url: str, raw_sql, tmp_p
         )
         assert raw_sql(fresh_url, schema) == raw_sql(store_url, schema)
     else:
+        server = request.getfixturevalue("postgres_server")
+        fresh_url = server.create_database()
+        try:
+            open_store(fresh_url).close()
+            assert _indexes(fresh_url, raw_sql) == upgraded
+            assert _pg_schema(fresh_url, raw_sql) == _pg_schema(store_url, raw_sql)
+        finally:
+            server.drop_database(fresh_url)
         assert len(upgraded) == 8  # every index of migration 2
 
 
 def test_opening_again_applies_nothing(store_url: str, raw_sql) -> None:
     open_store(store_url).close()
     open_store(store_url).close()
-    assert [r[0] for r in raw_sql(store_url, "SELECT version FROM schema_version")] == [1, 2]
+    assert [r[0] for r in raw_sql(store_url, "SELECT version FROM schema_version")] == [1, 2, 3]
 
 
 def test_a_newer_schema_is_refused(store_url: str, raw_sql) -> None:

@@ -19,6 +19,8 @@ from ._contract import (
     NotFound,
     StoreError,
     StoreUnavailable,
+    TokenInfo,
+    TokenStatus,
     Upload,
 )
 
@@ -35,6 +37,8 @@ __all__ = [
     "NotFound",
     "StoreError",
     "StoreUnavailable",
+    "TokenInfo",
+    "TokenStatus",
     "Upload",
     "open_store",
 ]

@@ -26,6 +26,8 @@ __all__ = [
     "NotFound",
     "StoreError",
     "StoreUnavailable",
+    "TokenInfo",
+    "TokenStatus",
     "Upload",
 ]
 
@@ -160,6 +162,31 @@ class Upload:
     created: datetime
     updated: datetime
     completed: datetime | None
+
+
+class TokenStatus(enum.StrEnum):
+    """Whether an API token authenticates: live, or refused since revoked or expired."""
+
+    LIVE = "live"
+    REVOKED = "revoked"
+    EXPIRED = "expired"
+
+
+@dataclass(frozen=True)
+class TokenInfo:
+    """An API token as stored: never the token nor its hash, only what identifies it.
+
+    `id` is the first 12 hex digits of the token's sha256 (`JobStore.token_id`); `status` is
+    computed from `revoked` and `expires` by the database's clock when the record is read.
+    """
+
+    id: str
+    user: str
+    created: datetime
+    expires: datetime | None
+    last_used: datetime | None
+    revoked: datetime | None
+    status: TokenStatus
 
 
 class JobStore(ABC):
@@ -325,16 +352,39 @@ class JobStore(ABC):
 
     # -- tokens -----------------------------------------------------------------------
     @abstractmethod
-    def create_token(self, user: str) -> str:
-        """A new random API token for `user`; only its sha256 is stored."""
+    def create_token(self, user: str, expires_in_s: float | None = None) -> str:
+        """A new random API token for `user` (expiring after `expires_in_s` seconds, or
+        never); only its sha256 is stored, so the caller shows it once."""
+
+    @abstractmethod
+    def token_id(self, token: str) -> str:
+        """The id `list_tokens` shows for `token` (no database access)."""
 
     @abstractmethod
     def user_for_token(self, token: str) -> str | None:
-        """The user a token belongs to, or None."""
+        """The user of a live token; None when unknown, revoked or expired."""
+
+    @abstractmethod
+    def authenticate(self, token: str, touch_every_s: float = 60.0) -> TokenInfo | None:
+        """The record of `token` (revoked or expired too, so the caller can say why it is
+        refused), or None when unknown. A live token's `last_used` is written only when older
+        than `touch_every_s`, so a busy client is not one write per request."""
+
+    @abstractmethod
+    def list_tokens(self, user: str | None = None) -> list[TokenInfo]:
+        """Every token (of `user`), oldest first, revoked and expired ones included."""
+
+    @abstractmethod
+    def revoke_token(self, token_id: str) -> TokenInfo:
+        """Revoke a token at once (NotFound if no such id); revoking again changes nothing."""
 
     @abstractmethod
     def count_tokens(self) -> int:
-        """Number of API tokens (zero means the service may run open on loopback)."""
+        """Number of tokens ever created, revoked and expired ones included.
+
+        Zero means the service may run open on loopback. Revoked tokens still count (and
+        none is ever deleted), so a server that had tokens never falls back to open mode.
+        """
 
     # -- housekeeping -----------------------------------------------------------------
     @abstractmethod
