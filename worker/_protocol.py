@@ -1,4 +1,4 @@
-"""What the supervisor and a job child agree on: the child's spec and its exit codes.
+"""What the supervisor and a job child agree on: the child's spec, its exit codes, a clock.
 
 Kept free of the numerical core so that the supervisor (which may run inside the service
 process) never imports NumPy or the workflow.
@@ -8,9 +8,43 @@ from __future__ import annotations
 
 import enum
 import json
+import threading
+import time
 from dataclasses import asdict, dataclass
+from typing import Protocol
 
-__all__ = ["SPEC_ENV", "ChildExit", "ChildSpec"]
+__all__ = ["SPEC_ENV", "SYSTEM_CLOCK", "ChildExit", "ChildSpec", "Clock", "SystemClock"]
+
+
+class Clock(Protocol):
+    """The time source of the worker's timing decisions (injectable: tests pass a fake one).
+
+    `monotonic()` is in seconds from an arbitrary origin; `sleep(s)` and `wait(event, s)`
+    block for `s` seconds of this clock (`wait` returns early, True, once `event` is set).
+    """
+
+    def monotonic(self) -> float: ...
+
+    def sleep(self, seconds: float) -> None: ...
+
+    def wait(self, event: threading.Event, seconds: float) -> bool: ...
+
+
+class SystemClock:
+    """The real clock: `time.monotonic`, `time.sleep`, `threading.Event.wait`."""
+
+    def monotonic(self) -> float:
+        return time.monotonic()
+
+    def sleep(self, seconds: float) -> None:
+        time.sleep(max(0.0, seconds))
+
+    def wait(self, event: threading.Event, seconds: float) -> bool:
+        return event.wait(max(0.0, seconds))
+
+
+SYSTEM_CLOCK: Clock = SystemClock()
+"""The default clock (stateless: sharing one instance is safe)."""
 
 SPEC_ENV = "ICGD_WORKER_CHILD_SPEC"
 """Environment variable carrying the child's spec as JSON (the store URL may hold a password,

@@ -1,8 +1,9 @@
 """The job's progress document (DESIGN §6 status: progress, stage, stages[...], message, eta_s).
 
 The job child updates a `ProgressTracker` once per iteration from the workflow's callback; the
-heartbeat thread reads `document()` at most about once a second and stores it with the lease
-renewal.  Pure bookkeeping: no I/O, an injectable clock, thread-safe.
+heartbeat thread stores `document()` with the lease renewal, a new one at most once per
+heartbeat interval (`ProgressThrottle` decides which).  Pure bookkeeping: no I/O, injectable
+clocks, thread-safe.
 """
 
 from __future__ import annotations
@@ -15,7 +16,9 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
-__all__ = ["ProgressTracker", "StageSpec"]
+from worker._protocol import SYSTEM_CLOCK, Clock
+
+__all__ = ["ProgressThrottle", "ProgressTracker", "StageSpec"]
 
 _PENDING, _RUNNING, _DONE = "pending", "running", "done"
 
@@ -185,3 +188,54 @@ class ProgressTracker:
                 "error": self._error,
                 "position_update_rms_A": self._rms,
             }
+
+
+class ProgressThrottle:
+    """Which progress documents the heartbeat stores: new ones, at most one per `interval_s`.
+
+    On each beat the heartbeat calls `take()`: `(version, document)` when the tracker changed
+    since the last stored document and `interval_s` (of `clock`) has passed since that one was
+    stored, else None.  Once the store accepted it, the heartbeat calls `stored(version)`; a
+    document that could not be written is offered again on the next beat.  `take(force=True)`
+    (the last beat of a job) skips the interval, never the "changed" condition.
+    """
+
+    def __init__(
+        self, tracker: ProgressTracker, interval_s: float, *, clock: Clock = SYSTEM_CLOCK
+    ) -> None:
+        if not interval_s > 0:
+            raise ValueError(f"interval_s must be > 0 s, got {interval_s}")
+        self._tracker = tracker
+        self._interval = float(interval_s)
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._stored_version: int | None = None
+        self._stored_at: float | None = None
+
+    def due_in_s(self) -> float:
+        """Seconds until a changed document may be stored (0: now)."""
+        with self._lock:
+            if self._stored_at is None:
+                return 0.0
+            return max(0.0, self._stored_at + self._interval - self._clock.monotonic())
+
+    def take(self, *, force: bool = False) -> tuple[int, dict[str, Any]] | None:
+        """The document to store with this beat, and its version; None: store none."""
+        version = self._tracker.version
+        with self._lock:
+            if version == self._stored_version:
+                return None
+            recent = self._stored_at is not None and (
+                self._clock.monotonic() - self._stored_at < self._interval
+            )
+            if recent and not force:
+                return None
+        # The document may be newer than `version` (a report in between): storing it under the
+        # older version only means the next beat stores it again.
+        return version, self._tracker.document()
+
+    def stored(self, version: int) -> None:
+        """The document of `version` (from `take`) is in the store now."""
+        with self._lock:
+            self._stored_version = version
+            self._stored_at = self._clock.monotonic()

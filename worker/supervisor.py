@@ -15,6 +15,10 @@ asks every child to checkpoint and stop, SIGKILLs those still running after
 While a child lives, the supervisor renews its lease too (the child may be importing, loading
 a large dataset or inside one long iteration); an expired lease therefore means the host or
 the supervisor is gone.  The supervisor imports neither NumPy nor the numerical core.
+
+Every interval (polling, sweeps, lease renewal, grace periods) is measured on an injectable
+`worker._protocol.Clock`, the real one by default.  The job's message and error never carry
+server paths: the attempt's log file is named in the server's own log only.
 """
 
 from __future__ import annotations
@@ -28,17 +32,19 @@ import socket
 import subprocess
 import sys
 import threading
-import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
-from worker._protocol import SPEC_ENV, ChildExit, ChildSpec
+from worker._protocol import SPEC_ENV, SYSTEM_CLOCK, ChildExit, ChildSpec, Clock
 from worker.store import ErrorKind, Job, JobStatus, JobStore, StoreError, open_store
 
 __all__ = ["Supervisor", "WorkerSettings", "describe_exit", "serve"]
 
 _log = logging.getLogger("icgd.worker")
+
+_SHUTDOWN_POLL_S = 0.05
+"""How often `stop()` looks whether the children have exited, while they checkpoint."""
 
 
 @dataclass(frozen=True)
@@ -78,9 +84,15 @@ class WorkerSettings:
             )
 
 
-def describe_exit(returncode: int, log_path: Path | None) -> str:
-    """Why a child ended without recording the job's end (the job's message or error)."""
-    see = f"; see {log_path}" if log_path is not None else ""
+_SEE_LOG = "; the worker's log of this attempt has the details"
+"""Where the user is pointed for more (the log's path is a server path: logged, never shown)."""
+
+
+def describe_exit(returncode: int) -> str:
+    """Why a child ended without recording the job's end (the job's message or error).
+
+    User-facing text: it names the attempt's log in neutral terms and never its server path.
+    """
     if returncode < 0:
         number = -returncode
         try:
@@ -93,8 +105,8 @@ def describe_exit(returncode: int, log_path: Path | None) -> str:
             if number == signal.SIGKILL
             else ""
         )
-        return f"the job process was killed by {name} ({number}){hint}{see}"
-    return f"the job process exited with code {returncode} without recording a result{see}"
+        return f"the job process was killed by {name} ({number}){hint}{_SEE_LOG}"
+    return f"the job process exited with code {returncode} without recording a result{_SEE_LOG}"
 
 
 @dataclass
@@ -106,7 +118,7 @@ class _Slot:
     process: subprocess.Popen[bytes]
     log_path: Path
     log: IO[bytes]
-    renewed: float = field(default_factory=time.monotonic)
+    renewed: float
     cancel_seen: float | None = None
     term_sent: float | None = None
     kill_sent: float | None = None
@@ -125,7 +137,10 @@ class Supervisor:
         *,
         name: str | None = None,
         python: str = sys.executable,
+        clock: Clock = SYSTEM_CLOCK,
     ) -> None:
+        """`python`: the interpreter that runs `-m worker.child`; `clock`: the time source of
+        every interval in `settings` (polling, sweeps, lease renewal, grace periods)."""
         if isinstance(slots, bool) or not isinstance(slots, int) or slots < 1:
             raise ValueError(f"slots must be an integer >= 1, got {slots!r}")
         self._url = store_url
@@ -134,6 +149,7 @@ class Supervisor:
         self._settings = settings or WorkerSettings()
         self._name = name or f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(3)}"
         self._python = python
+        self._clock = clock
         self._stop = threading.Event()
         self._slots: dict[str, _Slot] = {}
         self._lock = threading.Lock()
@@ -166,16 +182,16 @@ class Supervisor:
                 try:
                     self._reap(store)
                     self._watch(store)
-                    if time.monotonic() - last_sweep >= self._settings.reclaim_every_s:
+                    if self._clock.monotonic() - last_sweep >= self._settings.reclaim_every_s:
                         for job_id in store.reclaim_expired():
                             _log.warning("job %s: lease expired, taken back", job_id)
-                        last_sweep = time.monotonic()
+                        last_sweep = self._clock.monotonic()
                     self._fill(store)
                 except StoreError as exc:
                     _log.error("job store: %s", exc)
                 except Exception:
                     _log.exception("worker loop error (continuing)")
-                self._stop.wait(self._settings.poll_s)
+                self._clock.wait(self._stop, self._settings.poll_s)
         finally:
             self._shutdown(store)
             store.close()
@@ -190,13 +206,13 @@ class Supervisor:
                 return
             try:
                 self._spawn(job, worker_id)
-            except Exception as exc:
+            except Exception:  # the exception may name server paths: it goes to the log only
                 _log.exception("job %s: could not start its process", job.id)
                 store.fail(
                     job.id,
                     worker_id,
                     ErrorKind.SYSTEM_ERROR,
-                    f"the worker could not start the job process: {exc}",
+                    "the worker could not start the job process; the worker's log has the details",
                 )
 
     def _spawn(self, job: Job, worker_id: str) -> None:
@@ -226,11 +242,13 @@ class Supervisor:
             log.close()
             raise
         with self._lock:
-            self._slots[job.id] = _Slot(job.id, worker_id, process, log_path, log)
+            self._slots[job.id] = _Slot(
+                job.id, worker_id, process, log_path, log, renewed=self._clock.monotonic()
+            )
         _log.info("job %s: attempt %d started (pid %d)", job.id, job.attempt, process.pid)
 
     def _watch(self, store: JobStore) -> None:
-        now = time.monotonic()
+        now = self._clock.monotonic()
         s = self._settings
         for slot in list(self._slots.values()):
             if slot.process.poll() is not None:
@@ -263,7 +281,7 @@ class Supervisor:
 
     def _signal(self, slot: _Slot, sig: signal.Signals, why: str) -> None:
         _log.warning("job %s: %s to pid %d: %s", slot.job_id, sig.name, slot.process.pid, why)
-        now = time.monotonic()
+        now = self._clock.monotonic()
         if sig == signal.SIGTERM:
             slot.term_sent = now
         else:
@@ -299,13 +317,18 @@ class Supervisor:
             elif returncode == ChildExit.BAD_SPEC:  # retrying cannot help
                 detail = (
                     f"the job process refused the spec the worker gave it (exit {returncode}):"
-                    " the worker and worker.child differ in version; see"
-                    f" {slot.log_path}"
+                    f" the worker and worker.child differ in version{_SEE_LOG}"
                 )
                 store.fail(slot.job_id, slot.worker_id, ErrorKind.SYSTEM_ERROR, detail)
-                _log.error("job %s: %s", slot.job_id, detail)
+                _log.error("job %s: %s (log: %s)", slot.job_id, detail, slot.log_path)
             else:
-                self._requeue(store, slot, describe_exit(returncode, slot.log_path))
+                _log.warning(
+                    "job %s: its process ended with %d; its log: %s",
+                    slot.job_id,
+                    returncode,
+                    slot.log_path,
+                )
+                self._requeue(store, slot, describe_exit(returncode))
         except StoreError as exc:  # e.g. the lease was taken over meanwhile
             _log.warning("job %s: could not settle: %s", slot.job_id, exc)
 
@@ -333,11 +356,14 @@ class Supervisor:
         for slot in list(self._slots.values()):
             if slot.process.poll() is None:
                 self._signal(slot, signal.SIGTERM, "the worker is stopping")
-        deadline = time.monotonic() + self._settings.shutdown_grace_s
+        deadline = self._clock.monotonic() + self._settings.shutdown_grace_s
+        while any(slot.process.poll() is None for slot in self._slots.values()):
+            left = deadline - self._clock.monotonic()
+            if left <= 0:
+                break
+            self._clock.sleep(min(_SHUTDOWN_POLL_S, left))
         for slot in list(self._slots.values()):
-            try:
-                slot.process.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
+            if slot.process.poll() is None:
                 self._signal(slot, signal.SIGKILL, "no checkpoint in time")
                 slot.process.wait()
         try:

@@ -1,4 +1,5 @@
-"""The progress document: stages, fraction, ETA, and what survives a resume."""
+"""The progress document: stages, fraction, ETA, what survives a resume, and how often it is
+stored (on a fake clock: no test here depends on how fast the machine is)."""
 
 from __future__ import annotations
 
@@ -6,13 +7,14 @@ import json
 import os
 import subprocess
 import sys
+import threading
 
 import pytest
 
 from icgd_core.config import ReconstructionConfig, example_config
-from worker._protocol import SPEC_ENV, ChildExit, ChildSpec
+from worker._protocol import SPEC_ENV, SYSTEM_CLOCK, ChildExit, ChildSpec
 from worker.child import stage_specs
-from worker.progress import ProgressTracker, StageSpec
+from worker.progress import ProgressThrottle, ProgressTracker, StageSpec
 
 STAGES = [
     StageSpec("calibration", "calibration", 1),
@@ -29,6 +31,24 @@ class _Clock:
 
     def __call__(self) -> float:
         return self.t
+
+
+class _Monotonic:
+    """A `Clock` whose time moves only by `sleep`/`wait` (or by hand)."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def monotonic(self) -> float:
+        return self.t
+
+    def sleep(self, seconds: float) -> None:
+        self.t += seconds
+
+    def wait(self, event: threading.Event, seconds: float) -> bool:
+        if not event.is_set():
+            self.t += seconds
+        return event.is_set()
 
 
 def test_reports_move_through_the_stages_with_fraction_and_eta() -> None:
@@ -83,6 +103,72 @@ def test_a_resumed_run_keeps_the_finished_stages() -> None:
     assert doc["progress"] == pytest.approx(2 / 6)
     other = [StageSpec("stage1", "stage 1", 3)]  # another schedule: nothing is carried over
     assert ProgressTracker(other, 3, previous=stored).document()["stages"][0]["started"] is None
+
+
+def test_the_throttle_stores_new_documents_at_most_once_per_interval() -> None:
+    clock = _Monotonic()
+    tracker = ProgressTracker(STAGES, 96, clock=_Clock(0.0))
+    throttle = ProgressThrottle(tracker, 1.0, clock=clock)
+    stored: list[tuple[float, int, dict]] = []  # (clock time, version, document)
+
+    def beat() -> None:  # what the heartbeat does every 0.25 s (it renews the lease as well)
+        taken = throttle.take()
+        if taken is not None:
+            stored.append((clock.monotonic(), *taken))
+            throttle.stored(taken[0])
+
+    tracker.set_message("loading dataset")
+    beat()  # the first document goes out at once
+    assert [(t, d["message"]) for t, _, d in stored] == [(0.0, "loading dataset")]
+    for i in range(96):  # an iteration every 1/16 s, a beat every 4 iterations (exact floats)
+        clock.sleep(1 / 16)
+        tracker.report("stage2", i + 1, i, 1.0 / (i + 1), 0.01)
+        if i % 4 == 3:
+            beat()
+    times = [t for t, _, _ in stored]
+    assert times == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0]  # one per second, not one per beat
+    assert [d["iteration"] for _, _, d in stored[1:]] == [15, 31, 47, 63, 79, 95]
+    versions = [v for _, v, _ in stored]
+    assert versions == sorted(set(versions))
+    assert throttle.take() is None  # within the interval
+    clock.sleep(1.0)
+    assert throttle.take() is None  # nothing new since the one stored at 6 s
+    assert throttle.due_in_s() == 0.0
+
+
+def test_the_throttle_stores_nothing_unchanged_retries_failures_and_can_be_forced() -> None:
+    clock = _Monotonic()
+    tracker = ProgressTracker(STAGES, 6, clock=_Clock(0.0))
+    throttle = ProgressThrottle(tracker, 1.0, clock=clock)
+    version, _ = throttle.take()
+    throttle.stored(version)
+    assert throttle.due_in_s() == pytest.approx(1.0)
+    clock.sleep(5.0)
+    assert throttle.take() is None  # nothing new: nothing to store, however long it has been
+    tracker.set_message("writing results")
+    taken = throttle.take()
+    assert taken is not None
+    assert taken[1]["message"] == "writing results"
+    assert throttle.take() == taken  # not marked stored (the write failed): offered again
+    throttle.stored(taken[0])
+    tracker.complete()
+    assert throttle.take() is None  # too soon after the last one...
+    forced = throttle.take(force=True)  # ...unless it is the job's last beat
+    assert forced is not None
+    assert forced[1]["progress"] == 1.0
+    throttle.stored(forced[0])
+    assert throttle.take(force=True) is None
+    with pytest.raises(ValueError, match="interval_s"):
+        ProgressThrottle(tracker, 0.0)
+
+
+def test_the_system_clock_waits_on_events() -> None:
+    event = threading.Event()
+    event.set()
+    assert SYSTEM_CLOCK.wait(event, 60.0) is True  # returns at once: the event is set
+    assert SYSTEM_CLOCK.wait(threading.Event(), 0.0) is False
+    SYSTEM_CLOCK.sleep(-1.0)  # a negative interval is no interval
+    assert SYSTEM_CLOCK.monotonic() <= SYSTEM_CLOCK.monotonic()
 
 
 def test_stage_specs_follow_the_schedule_and_mode() -> None:

@@ -1,28 +1,32 @@
 """The supervisor runs real jobs in child processes: results, progress, cancel, kills, errors.
 
-The cancel test runs on both store backends (PostgreSQL: a real throw-away server).
+The cancel test runs on both store backends (PostgreSQL: a real throw-away server).  No test
+here measures real time: what depends on intervals (grace periods, lease renewal, shutdown)
+runs on a `ManualClock` the test moves, with a stub child in place of `worker.child`; real
+time only bounds a hang.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import logging
 import math
 import os
 import signal
+import sys
 import time
 from datetime import datetime
 from pathlib import Path
 
-import numpy as np
 import pytest
 import zarr
-from _jobkit import FAST, add_ready_dataset, running_supervisor, wait_for
+from _jobkit import FAST, ManualClock, add_ready_dataset, running_supervisor, wait_for
 from PIL import Image
 
 from icgd_core.results import RESULT_KEYS
 from worker.store import ErrorKind, JobStatus, JobStore, open_store
-from worker.supervisor import describe_exit
+from worker.supervisor import WorkerSettings, describe_exit
 
 LONG = 100_000  # iterations: a job that only ends when it is cancelled or killed
 STAGES = ["calibration", "stage1", "stage2", "stage3", "stage4"]
@@ -70,24 +74,28 @@ def _alive(pid: int) -> bool:
 def test_a_job_runs_to_success_with_results_previews_and_progress(db, tiny_data, tmp_path):
     config = tiny_data.config(300)
     job = db.create_job("alice", add_ready_dataset(db, tiny_data.path), config)
-    seen: list[tuple[float, dict]] = []  # (when first seen, progress document)
+    seen: list[dict] = []  # each progress document stored, as far as polling catches them
     with running_supervisor(_url(db), tmp_path / "storage") as supervisor:
         while (now := db.get_job(job.id)).status in ("queued", "running"):
-            if not seen or seen[-1][1] != now.progress:
-                seen.append((time.monotonic(), now.progress))
+            if not seen or seen[-1] != now.progress:
+                seen.append(now.progress)
             time.sleep(0.01)
         wait_for("the child to be reaped", lambda: supervisor.running() == {}, 30)
     done = db.get_job(job.id)
     assert done.status is JobStatus.SUCCEEDED, done.error
     assert done.attempt == 1
 
-    # Progress: stored at most once per heartbeat, while iterations run faster than that.
-    iterating = [(t, p) for t, p in seen if 0 < p["progress"] < 1 and "iteration" in p["message"]]
-    assert len(iterating) >= 3
-    assert np.diff([t for t, _ in iterating]).min() >= 0.8 * FAST.heartbeat_s
-    assert max(np.diff([p["iteration"] for _, p in iterating])) > 1
-    assert all(p["stage"] in STAGES for _, p in iterating)
-    assert all(p["eta_s"] is None or p["eta_s"] >= 0 for _, p in iterating)
+    # Progress moves forward only (how often it is stored is test_progress's, on a fake
+    # clock: the counts here hold however fast or loaded the machine is).
+    iterating = [p for p in seen if 0 < p["progress"] < 1 and ": iteration " in p["message"]]
+    assert 1 <= len(iterating) <= 300
+    iterations = [p["iteration"] for p in iterating]
+    assert iterations == sorted(set(iterations))
+    assert all(0 <= i < 300 for i in iterations)
+    assert [p["progress"] for p in iterating] == sorted(p["progress"] for p in iterating)
+    stage_index = [STAGES.index(p["stage"]) for p in iterating]
+    assert stage_index == sorted(stage_index)
+    assert all(p["eta_s"] is None or p["eta_s"] >= 0 for p in iterating)
 
     final = done.progress
     assert final["progress"] == 1.0
@@ -129,13 +137,14 @@ def test_cancel_stops_a_running_job_and_keeps_partial_results(
     job = store.create_job(
         "alice", add_ready_dataset(store, tiny_data.path), tiny_data.config(LONG)
     )
-    with running_supervisor(store_url, tmp_path / "storage"):
+    patient = dataclasses.replace(FAST, cancel_grace_s=3600.0)  # no SIGTERM during the test
+    with running_supervisor(store_url, tmp_path / "storage", settings=patient):
         wait_for("20 iterations", lambda: _iteration(store, job.id) >= 20)
-        asked = time.monotonic()
         store.request_cancel(job.id)
-        done = wait_for("cancelled", lambda: _status(store, job.id, JobStatus.CANCELLED), 30)
-        latency = time.monotonic() - asked
-    assert latency < FAST.cancel_grace_s  # cooperative: no SIGTERM was needed
+        done = wait_for("cancelled", lambda: _status(store, job.id, JobStatus.CANCELLED), 120)
+    # Cooperative: the child itself saw the request and saved its partial results (a child
+    # stopped by a signal is released, and a released cancelled job has none).
+    assert done.result_path is not None
     group = zarr.open_group(done.result_path, mode="r")
     assert group.attrs["completed"] is False
     stopped_at = group.attrs["iteration"]
@@ -162,6 +171,10 @@ def test_a_child_killed_on_its_last_attempt_fails_the_job_worker_lost(db, tiny_d
     assert failed.error.detail.startswith("the job process was killed by SIGKILL (9)")
     assert "out-of-memory" in failed.error.detail
     assert "last allowed attempt (2 of 2)" in failed.error.detail
+    assert "the worker's log of this attempt has the details" in failed.error.detail
+    for text in (failed.error.detail, failed.progress.get("message") or ""):
+        assert str(tmp_path) not in text  # server paths stay in the server's log
+        assert "attempt-" not in text
 
 
 def test_an_unresponsive_child_is_terminated_then_killed_on_cancel(db, tiny_data, tmp_path):
@@ -209,11 +222,133 @@ def test_user_errors_fail_the_job_and_slots_run_jobs_side_by_side(db, tiny_data,
     assert "broken.h5" in ended["bad_file"].error.detail
 
 
-def test_describe_exit_names_signals_and_codes(tmp_path):
-    log = tmp_path / "a.log"
-    assert describe_exit(-9, log).startswith("the job process was killed by SIGKILL (9)")
-    assert "out-of-memory" in describe_exit(-9, None)
-    assert "SIGSEGV" in describe_exit(-11, None)
-    assert describe_exit(3, log) == (
-        f"the job process exited with code 3 without recording a result; see {log}"
+def test_describe_exit_names_signals_and_codes_but_no_path():
+    assert describe_exit(-9).startswith("the job process was killed by SIGKILL (9)")
+    assert "out-of-memory" in describe_exit(-9)
+    assert "SIGSEGV" in describe_exit(-11)
+    assert "signal 99 (99)" in describe_exit(-99)
+    assert describe_exit(3) == (
+        "the job process exited with code 3 without recording a result;"
+        " the worker's log of this attempt has the details"
     )
+    assert all("/" not in describe_exit(code) for code in (-9, -11, -99, 1, 3))
+
+
+# -- timing on a manual clock -------------------------------------------------------------
+
+# Fake seconds: the clock moves only when the test steps it, one poll per step.
+SLOW = WorkerSettings(
+    lease_s=60.0,  # fake seconds between renewals (lease / 3), real seconds in the store
+    heartbeat_s=1.0,
+    poll_s=1.0,
+    reclaim_every_s=5.0,
+    checkpoint_every=0,
+    cancel_grace_s=30.0,
+    kill_grace_s=10.0,
+    shutdown_grace_s=25.0,
+)
+
+_STUBBORN_CHILD = """#!{python}
+# Stands in for `python -m worker.child` (its arguments are ignored): it never touches the
+# store and ignores SIGTERM, as a hung job would, so only SIGKILL ends it.
+import os, signal, sys, time
+signal.signal(signal.SIGTERM, signal.SIG_IGN)
+ready = os.path.join(os.path.dirname(sys.argv[0]), "ready-%d" % os.getpid())
+open(ready, "w").close()  # SIGTERM is ignored from now on
+while True:
+    time.sleep(3600)
+"""
+
+
+@pytest.fixture
+def stubborn_python(tmp_path: Path) -> str:
+    """An 'interpreter' whose `-m worker.child` is a child that only SIGKILL ends."""
+    stub = tmp_path / "stubborn-child"
+    stub.write_text(_STUBBORN_CHILD.format(python=sys.executable))
+    stub.chmod(0o755)
+    return str(stub)
+
+
+def _signals(caplog: pytest.LogCaptureFixture) -> list[str]:
+    """The signals the supervisor logged sending, in order."""
+    sent = []
+    for record in caplog.records:
+        for sig in ("SIGTERM", "SIGKILL"):
+            if record.name == "icgd.worker" and f": {sig} to pid " in record.getMessage():
+                sent.append(sig)
+    return sent
+
+
+def _stub_job(db: JobStore, tmp_path: Path):
+    dataset = add_ready_dataset(db, tmp_path / "stubborn-child")  # never read by the stub
+    return db.create_job("alice", dataset, {})
+
+
+def _stub_ready(supervisor, job_id: str, tmp_path: Path) -> int:
+    """The stub child's pid, once it ignores SIGTERM."""
+    pid = supervisor.running()[job_id]
+    wait_for("the stub child to start", (tmp_path / f"ready-{pid}").exists)
+    return pid
+
+
+def test_cancel_escalates_to_sigterm_then_sigkill_after_the_grace_periods(
+    db, tmp_path, stubborn_python, caplog
+):
+    caplog.set_level(logging.INFO, logger="icgd.worker")
+    clock = ManualClock()
+    job = _stub_job(db, tmp_path)
+    url, storage = _url(db), tmp_path / "storage"
+    with running_supervisor(
+        url, storage, settings=SLOW, clock=clock, python=stubborn_python
+    ) as supervisor:
+        clock.settle()  # the first turn (t = 0) claimed the job and started its child
+        _stub_ready(supervisor, job.id, tmp_path)
+        assert db.get_job(job.id).status is JobStatus.RUNNING
+        db.request_cancel(job.id)
+        renewed_at, sent_at = [], {}
+        expires = db.get_job(job.id).lease_expires
+        while "SIGKILL" not in sent_at:
+            assert clock.monotonic() < 100, sent_at  # a hang guard in fake seconds
+            now = clock.step(SLOW.poll_s)
+            seen = db.get_job(job.id)
+            if seen.lease_expires != expires:  # only the supervisor renews: the stub cannot
+                renewed_at.append(now)
+                expires = seen.lease_expires
+            for sig in _signals(caplog):
+                sent_at.setdefault(sig, now)
+        # The cancel was seen at t = 1: SIGTERM 30 s later, SIGKILL 10 s after that; the
+        # lease was renewed every lease / 3 = 20 s meanwhile.
+        assert sent_at == {"SIGTERM": 31.0, "SIGKILL": 41.0}
+        assert renewed_at == [20.0, 40.0]
+        done = wait_for(
+            "the killed child to be reaped and its job settled",
+            lambda: (clock.step(SLOW.poll_s), _status(db, job.id, JobStatus.CANCELLED))[1],
+        )
+    assert done.result_path is None  # the stub wrote nothing
+    assert done.attempt == 1
+
+
+def test_stop_gives_children_the_shutdown_grace_then_sigkill_and_releases_the_job(
+    db, tmp_path, stubborn_python, caplog
+):
+    caplog.set_level(logging.INFO, logger="icgd.worker")
+    clock = ManualClock()
+    job = _stub_job(db, tmp_path)
+    url, storage = _url(db), tmp_path / "storage"
+    with running_supervisor(url, storage, settings=SLOW, clock=clock, python=stubborn_python) as (
+        supervisor
+    ):
+        clock.settle()
+        pid = _stub_ready(supervisor, job.id, tmp_path)
+        waits = clock.waits
+        supervisor.stop()
+        clock.settle(waits + 1)  # the loop's wait returned (stop); the shutdown sleeps
+        assert _signals(caplog) == ["SIGTERM"]
+        while clock.monotonic() < SLOW.shutdown_grace_s - 1:
+            clock.step(1.0)  # the child ignores SIGTERM: it checkpoints "forever"
+            assert _signals(caplog) == ["SIGTERM"]
+            assert _alive(pid)
+        clock.advance(1.0)  # the grace is over: SIGKILL, and run() returns
+    assert _signals(caplog) == ["SIGTERM", "SIGKILL"]
+    released = db.get_job(job.id)
+    assert (released.status, released.attempt, released.worker_id) == ("queued", 0, None)
