@@ -1,7 +1,10 @@
 """Dataset I/O: probe and load HDF5/EMD, .npy, zarr and Merlin .mib files; write simulations.
 
 Every reader raises :class:`DatasetError` with a message that names the file, the dataset or
-byte offset, and the fix.
+byte offset, and the fix. Uploads are hostile until proven otherwise: no reader opens a file
+outside the dataset (HDF5 external links, external storage and virtual datasets are refused,
+zarr keys are confined to the store), and declared sizes the file does not hold are refused
+before any frame is read.
 """
 
 from icgd_core.io.errors import DatasetError

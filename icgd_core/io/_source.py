@@ -16,11 +16,14 @@ from icgd_core.config import DataFormat
 from icgd_core.io.errors import DatasetError
 
 __all__ = [
+    "BOMB_MIN_BYTES",
+    "MAX_COMPRESSION_RATIO",
     "MAX_DETECTOR_PX",
     "MAX_FRAMES",
     "MIN_DETECTOR_PX",
     "FrameSource",
     "check_positions",
+    "human_bytes",
     "physical_memory_bytes",
     "scan_shape_suggestions",
 ]
@@ -28,6 +31,12 @@ __all__ = [
 MIN_DETECTOR_PX = 8
 MAX_DETECTOR_PX = 4096
 MAX_FRAMES = 2**26
+# Counted detector data compress 10–100× (sparse frames, bitshuffle/LZ4); a dataset that
+# declares more than 1000 times the bytes it stores is a decompression bomb or a fill-value
+# placeholder, not frames. Below 256 MiB the worst case is cheap, so small arrays (masks,
+# test data) are not judged.
+MAX_COMPRESSION_RATIO = 1000
+BOMB_MIN_BYTES = 256 << 20
 
 
 class FrameSource:
@@ -124,9 +133,9 @@ class FrameSource:
     # ---- reading ------------------------------------------------------------------------------
     def read_frames(self, start: int, stop: int) -> np.ndarray:
         """Frames ``[start, stop)`` by flat index, ``(n, det_y, det_x)`` in the stored dtype."""
-        if self._read_frames_override is not None:
-            return self._read_frames_override(start, stop)
         try:
+            if self._read_frames_override is not None:
+                return self._read_frames_override(start, stop)
             if len(self.shape) == 3:
                 return np.asarray(self._array[start:stop])
             nx = self.shape[1]
@@ -215,6 +224,11 @@ def scan_shape_suggestions(n_frames: int, limit: int = 6) -> list[tuple[int, int
         if a != b:
             out.append((b, a))
     return out[:limit]
+
+
+def human_bytes(n: int) -> str:
+    """``n`` bytes for messages: GiB from 1 GiB up, else bytes."""
+    return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n} bytes"
 
 
 def physical_memory_bytes() -> int | None:

@@ -5,6 +5,7 @@ import contextlib
 import dataclasses
 import datetime
 import json
+import math
 import os
 import re
 from importlib.metadata import PackageNotFoundError, version
@@ -14,7 +15,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from icgd_core.config import DataConfig, DataFormat
-from icgd_core.io._source import FrameSource
+from icgd_core.io._source import (
+    BOMB_MIN_BYTES,
+    MAX_COMPRESSION_RATIO,
+    MAX_FRAMES,
+    FrameSource,
+    human_bytes,
+)
 from icgd_core.io.errors import DatasetError
 from icgd_core.io.positions import scan_indices
 from icgd_core.physics import wavelength_A
@@ -26,6 +33,8 @@ __all__ = ["HDF5_SIGNATURE", "open_hdf5", "write_simulation_h5"]
 
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 _MAX_LISTED = 20
+_MAX_SOFT_LINKS = 16  # HDF5's own default limit on link traversals (H5L_NUM_LINKS)
+_MAX_POSITION_VALUES = 2 * MAX_FRAMES  # (N, 2) positions of the largest scan read
 
 
 def _h5py():
@@ -49,22 +58,142 @@ def _list_datasets(f) -> list[str]:
     return found
 
 
-def _check_links(f, name: str, path: str) -> None:
-    """Refuse paths that leave the file through an external link."""
+def _outside(path: str, name: str, what: str) -> DatasetError:
+    return DatasetError(
+        f"'{path}': {what}; data outside the uploaded file are never read: copy the data into "
+        f"the file (h5repack) and upload it again",
+        path=path,
+        dataset=name,
+    )
+
+
+def _is_group(f, hard_path: str) -> bool:
+    """Whether the object at a path of hard links is a group (without opening it)."""
     h5py = _h5py()
-    parts = [p for p in name.split("/") if p]
-    for i in range(1, len(parts) + 1):
-        sub = "/" + "/".join(parts[:i])
+    return h5py.h5o.get_info(f.id, hard_path.encode()).type == h5py.h5o.TYPE_GROUP
+
+
+def _resolve(f, name: str, path: str) -> str | None:
+    """The hard-link path of ``name`` after following its soft links; none when absent.
+
+    Every component of the path, and of every soft link's target, is looked at as a link:
+    an external link anywhere on the way is refused, so nothing outside the file is opened.
+    """
+    h5py = _h5py()
+    if "\0" in name:
+        raise DatasetError(
+            f"'{path}': {name!r} holds a NUL character, which no HDF5 path has; check "
+            "data.dataset_path / data.positions_path",
+            path=path,
+            dataset=name,
+        )
+    pending = [p for p in name.split("/") if p and p != "."]
+    done: list[str] = []
+    hops = 0
+    while pending:
+        part = pending.pop(0)
+        if done and not _is_group(f, "/" + "/".join(done)):
+            return None  # a path through a dataset names nothing
+        sub = "/" + "/".join([*done, part])
         link = f.get(sub, getlink=True)
         if link is None:
-            return
+            return None
         if isinstance(link, h5py.ExternalLink):
+            raise _outside(path, name, f"'{sub}' (on the way to '{name}') is an external link")
+        if isinstance(link, h5py.SoftLink):
+            hops += 1
+            if hops > _MAX_SOFT_LINKS:
+                raise DatasetError(
+                    f"'{path}': '{name}' goes through more than {_MAX_SOFT_LINKS} soft links (a "
+                    "loop?); point data.dataset_path / data.positions_path at the dataset itself",
+                    path=path,
+                    dataset=name,
+                )
+            target = [p for p in link.path.split("/") if p and p != "."]
+            if link.path.startswith("/"):
+                done = []
+            pending = target + pending
+            continue
+        done.append(part)
+    return "/" + "/".join(done)
+
+
+def _check_storage(dset, name: str, path: str) -> None:
+    """Refuse declared data the file does not hold: unwritten chunks, or a compression bomb."""
+    h5py = _h5py()
+    logical = math.prod(dset.shape or ()) * dset.dtype.itemsize
+    if logical == 0:
+        return
+    stored = dset.id.get_storage_size()
+    where = f"'{path}': dataset '{name}'"
+    declared = f"the file declares {human_bytes(logical)} but stores {stored} bytes"
+    if dset.chunks is not None:
+        need = math.prod(-(-s // c) for s, c in zip(dset.shape, dset.chunks, strict=True))
+        have = dset.id.get_num_chunks()
+        if have < need:
             raise DatasetError(
-                f"'{path}': '{sub}' is an external link to '{link.filename}'; data outside the "
-                "uploaded file are not read: copy them into the file",
+                f"{where}: {need - have} of {need} chunks were never written; {declared}. The "
+                "acquisition did not finish or the copy is incomplete: write every frame (or "
+                "re-copy the file) and upload it again",
                 path=path,
                 dataset=name,
             )
+    elif stored == 0 and dset.id.get_create_plist().get_layout() != h5py.h5d.COMPACT:
+        raise DatasetError(
+            f"{where} was never written; {declared}: write the data (or re-copy the file) and "
+            "upload it again",
+            path=path,
+            dataset=name,
+        )
+    if logical >= BOMB_MIN_BYTES and logical > MAX_COMPRESSION_RATIO * stored:
+        raise DatasetError(
+            f"{where}: {declared}, a compression ratio of {logical / max(stored, 1):.0f}:1 (more "
+            f"than {MAX_COMPRESSION_RATIO}:1 is not detector data); check data.dataset_path, or "
+            "store the frames with ordinary compression",
+            path=path,
+            dataset=name,
+        )
+
+
+def _guarded_dapl(path: str):
+    """Dataset access that points HDF5's external-file and virtual-source prefixes at a
+    directory that cannot exist (below the file itself), so a relative external name that a
+    check missed resolves to nothing. Absolute names ignore the prefix: the checks refuse them.
+    """
+    h5py = _h5py()
+    nowhere = os.path.join(os.fsencode(path), b"no-external-files")
+    dapl = h5py.h5p.create(h5py.h5p.DATASET_ACCESS)
+    dapl.set_efile_prefix(nowhere)
+    dapl.set_virtual_prefix(nowhere)
+    return dapl
+
+
+def _vetted_object(f, name: str, path: str, *, check_storage: bool = True):
+    """The object at ``name`` in the open file ``f`` (none when absent), after refusing
+    anything that would make HDF5 read outside the file: an external link on the path, a
+    dataset with external raw storage or a virtual dataset; and (``check_storage``, which the
+    datacube defers until its layout is checked) datasets whose declared size the file does not
+    hold. Every object the loader opens goes through here. A dataset comes back opened with
+    :func:`_guarded_dapl`.
+    """
+    h5py = _h5py()
+    resolved = _resolve(f, name, path)
+    if resolved is None:
+        return None
+    if h5py.h5o.get_info(f.id, resolved.encode()).type != h5py.h5o.TYPE_DATASET:
+        return f.get(resolved)
+    # open it guarded first: HDF5 refuses other prefixes while the dataset is open
+    dset_id = h5py.h5d.open(f.id, resolved.encode(), dapl=_guarded_dapl(path))
+    obj = h5py.Dataset(dset_id, readonly=True)
+    if obj.external:
+        raise _outside(
+            path, name, f"dataset '{name}' keeps its bytes in another file (HDF5 external storage)"
+        )
+    if obj.is_virtual:
+        raise _outside(path, name, f"dataset '{name}' is a virtual dataset mapping other files")
+    if check_storage:
+        _check_storage(obj, name, path)
+    return obj
 
 
 def _open_error(path: str, exc: OSError) -> DatasetError:
@@ -89,17 +218,40 @@ def _positions_reader(f, path: str):
     h5py = _h5py()
 
     def read(name: str) -> np.ndarray | None:
-        _check_links(f, name, path)
-        obj = f.get(name)
+        obj = _vetted_object(f, name, path)
         if obj is None:
             return None
         if not isinstance(obj, h5py.Dataset):
             raise DatasetError(
                 f"'{path}': '{name}' is a group, not a positions dataset", path=path, dataset=name
             )
+        if obj.size > _MAX_POSITION_VALUES:
+            raise DatasetError(
+                f"'{path}': positions '{name}' have shape {obj.shape}, far more values than a "
+                "scan's (N, 2) positions; check data.positions_path",
+                path=path,
+                dataset=name,
+            )
         return obj[()]
 
     return read
+
+
+def _open_file(path: str):
+    """``(h5py.File, file object)``: HDF5 reads the file through the Python file object, so an
+    external link or a virtual dataset's source (when a check missed one) opens this same file,
+    never another.
+    """
+    h5py = _h5py()
+    fh = open(path, "rb")  # noqa: SIM115  (closed with the h5py file)
+    try:
+        return h5py.File(fh, "r"), fh
+    except OSError as exc:
+        fh.close()
+        raise _open_error(path, exc) from exc
+    except BaseException:
+        fh.close()
+        raise
 
 
 def open_hdf5(path: str, data: DataConfig) -> FrameSource:
@@ -114,14 +266,15 @@ def open_hdf5(path: str, data: DataConfig) -> FrameSource:
             f"{head!r}); set data.format to the file's real format",
             path=path,
         )
-    try:
-        f = h5py.File(path, "r")
-    except OSError as exc:
-        raise _open_error(path, exc) from exc
+    f, fh = _open_file(path)
+
+    def close() -> None:
+        f.close()
+        fh.close()
+
     try:
         name = data.dataset_path
-        _check_links(f, name, path)
-        obj = f.get(name)
+        obj = _vetted_object(f, name, path, check_storage=False)
         if obj is None or not isinstance(obj, h5py.Dataset):
             listing = "; ".join(_list_datasets(f)) or "no datasets"
             what = "is a group, not a dataset" if obj is not None else "does not exist"
@@ -131,25 +284,20 @@ def open_hdf5(path: str, data: DataConfig) -> FrameSource:
                 path=path,
                 dataset=name,
             )
-        if obj.is_virtual or obj.external:
-            raise DatasetError(
-                f"'{path}': dataset '{name}' keeps its data outside the file (virtual or external "
-                "storage), which is not read; copy the data into the file (h5repack)",
-                path=path,
-                dataset=name,
-            )
-        return FrameSource(
+        source = FrameSource(
             format=DataFormat.HDF5,
             path=path,
             location=f"'{path}' dataset '{obj.name}'",
             array=obj,
             dataset_path=obj.name,
             read_positions=_positions_reader(f, path),
-            close=f.close,
+            close=close,
             size_bytes=os.path.getsize(path),
         )
+        _check_storage(obj, name, path)
+        return source
     except BaseException:
-        f.close()
+        close()
         raise
 
 

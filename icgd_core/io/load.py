@@ -1,10 +1,11 @@
 """Load a dataset into the engine's layout: float32 ``(N, K, K)`` patterns, ifftshifted once.
 
 One pass over the file, a block of scan rows at a time: read, drop fly-back columns, crop, bin,
-check for NaN/Inf and empty patterns, ifftshift, store. A large memory-mapped file is therefore
-read once.
+check for NaN/Inf, negative and empty patterns, ifftshift, store. A large memory-mapped file is
+therefore read once.
 """
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -18,9 +19,12 @@ from icgd_core.io._source import FrameSource, physical_memory_bytes
 from icgd_core.io.errors import DatasetError
 from icgd_core.io.positions import raster_positions
 from icgd_core.io.probe_file import (
+    LOAD_BLOCK_BYTES,
     NOMINAL_NAME,
     TRUE_NAME,
     ScanPlan,
+    block_rows,
+    load_bytes,
     open_source,
     plan_scan,
     read_file_positions,
@@ -33,10 +37,15 @@ if TYPE_CHECKING:
 
 __all__ = ["Dataset", "check_values", "dataset_from_simulation", "load_dataset"]
 
-_CHUNK_BYTES = 64 << 20
+_CHUNK_BYTES = LOAD_BLOCK_BYTES
 # An all-zero pattern is implausible when patterns hold this many counts on average
 # (Poisson probability exp(-20) ≈ 2e-9); below it (very low dose) empty patterns are kept.
 _ZERO_PATTERN_MIN_MEAN = 20.0
+# Patterns are detector counts or intensities. Dark-subtracted detectors (EMPAD, gain-normalised
+# Gatan) leave small negative noise around zero, which the loader clamps to 0; negative values
+# holding more than 1 % of the positive mass are no such noise but wrong data (a signed/unsigned
+# mix-up, a background subtracted twice, a phase image), and are refused.
+_MAX_NEGATIVE_FRACTION = 0.01
 
 
 @dataclass(frozen=True)
@@ -84,31 +93,37 @@ def _bin(frames: np.ndarray, b: int) -> np.ndarray:
 def _check_memory(src: FrameSource, plan: ScanPlan) -> None:
     ny, nx = plan.scan_shape
     ky, kx = plan.pattern_shape
-    need = ny * nx * ky * kx * np.dtype(REAL).itemsize
+    need = load_bytes(src, plan, _CHUNK_BYTES)
     have = physical_memory_bytes()
     if have is not None and need > have:
         raise DatasetError(
             f"{src.location}: loading needs {need / 2**30:.1f} GiB ({ny * nx} patterns of "
-            f"{ky}×{kx} float32) but this machine has {have / 2**30:.1f} GiB; set "
-            "data.detector_bin or data.detector_crop_px, or use a larger worker",
+            f"{ky}×{kx} float32 and the block being read) but this machine has "
+            f"{have / 2**30:.1f} GiB; set data.detector_bin or data.detector_crop_px, or use a "
+            "larger worker",
             path=src.path,
             dataset=src.dataset_path,
         )
 
 
 class _ValueTally:
-    """NaN/Inf and empty-pattern bookkeeping over blocks of patterns, then one verdict.
+    """NaN/Inf, negative and empty-pattern bookkeeping over blocks of patterns, then one verdict.
 
-    ``where(m)`` names pattern ``m`` for messages (a scan index, or a file frame); non-finite
-    values are zeroed in the block handed back, so the caller can store it.
+    ``where(m)`` names pattern ``m`` for messages (a scan index, or a file frame). In the block
+    handed back non-finite values are zeroed and negative values clamped to 0, so the caller
+    can store it; :meth:`finish` refuses the dataset when either was more than noise.
     """
 
     def __init__(self, src: FrameSource, n: int, where, fix_nonfinite: str):
         self.src, self.n, self.where, self.fix_nonfinite = src, n, where, fix_nonfinite
         self.may_be_nonfinite = src.dtype.kind == "f"  # integer counts cannot hold NaN
+        self.may_be_negative = src.dtype.kind in "if"
         self.bad_values = self.bad_patterns = self.zero_patterns = 0
         self.first_bad = self.first_zero = -1
-        self.total = 0.0
+        self.total = self.negative = 0.0
+        self.heavy: tuple[int, float, float] | None = None  # first pattern negative beyond noise
+        self.nonpositive = 0
+        self.first_nonpositive: tuple[int, float] | None = None
 
     def add(self, frames: np.ndarray, first: int) -> np.ndarray:
         if self.may_be_nonfinite:
@@ -126,7 +141,27 @@ class _ValueTally:
             self.zero_patterns += int(zeros.sum())
             if self.first_zero < 0:
                 self.first_zero = first + int(np.argmax(zeros))
+        if self.may_be_negative and frames.size and frames.min() < 0:
+            frames = self._negatives(frames, first, zeros)
         return frames
+
+    def _negatives(self, frames: np.ndarray, first: int, zeros: np.ndarray) -> np.ndarray:
+        """Tally the negative mass of a block and hand it back clamped to 0."""
+        sums = frames.sum(axis=(1, 2), dtype=np.float64)
+        negative = -np.minimum(frames, 0).sum(axis=(1, 2), dtype=np.float64)
+        positive = sums + negative
+        self.negative += float(negative.sum())
+        heavy = negative > _MAX_NEGATIVE_FRACTION * positive
+        if self.heavy is None and heavy.any():
+            m = int(np.argmax(heavy))
+            self.heavy = (first + m, float(negative[m]), float(positive[m]))
+        nonpositive = (sums <= 0) & ~zeros
+        if nonpositive.any():
+            self.nonpositive += int(nonpositive.sum())
+            if self.first_nonpositive is None:
+                m = int(np.argmax(nonpositive))
+                self.first_nonpositive = (first + m, float(sums[m]))
+        return np.maximum(frames, 0)
 
     def finish(self) -> None:
         src, n = self.src, self.n
@@ -145,6 +180,7 @@ class _ValueTally:
                 path=src.path,
                 dataset=src.dataset_path,
             )
+        self._check_negatives()
         mean = self.total / max(1, n - self.zero_patterns)
         if self.zero_patterns and mean >= _ZERO_PATTERN_MIN_MEAN:
             raise DatasetError(
@@ -156,16 +192,54 @@ class _ValueTally:
                 dataset=src.dataset_path,
             )
 
+    def _check_negatives(self) -> None:
+        src, n = self.src, self.n
+        positive = self.total + self.negative
+        if self.negative > _MAX_NEGATIVE_FRACTION * positive:
+            first = ""
+            if self.heavy is not None:
+                m, neg, pos = self.heavy
+                first = (
+                    f"; the first pattern beyond 1 % is {self.where(m)} ({neg:.4g} negative "
+                    f"against {pos:.4g} positive)"
+                )
+            share = (
+                f"{100 * self.negative / positive:.3g} % of the positive {positive:.4g}"
+                if positive > 0
+                else "and no value is positive"
+            )
+            raise DatasetError(
+                f"{src.location}: negative values sum to -{self.negative:.4g}, {share}{first}. "
+                "Detector counts or dark-subtracted intensities dip "
+                f"below zero by noise only (at most {100 * _MAX_NEGATIVE_FRACTION:g} %): check "
+                "data.dataset_path, the dtype (signed or unsigned), and that the dark reference "
+                "is subtracted once",
+                path=src.path,
+                dataset=src.dataset_path,
+            )
+        if self.first_nonpositive is not None and positive > 0:
+            m, total = self.first_nonpositive
+            mean = self.total / max(1, n - self.zero_patterns)
+            raise DatasetError(
+                f"{src.location}: {self.nonpositive} of {n} patterns sum to zero or less (the "
+                f"first is {self.where(m)}, sum {total:.4g}) while the patterns hold {mean:.4g} "
+                "on average; a pattern without signal but with negative values is not detector "
+                "data: check the dark subtraction and data.frame_offset",
+                path=src.path,
+                dataset=src.dataset_path,
+            )
 
-def _read_patterns(src: FrameSource, plan: ScanPlan) -> np.ndarray:
+
+def _read_patterns(
+    src: FrameSource, plan: ScanPlan, on_block: Callable[[float], None] | None
+) -> np.ndarray:
     ny, nx_rec = plan.recorded_scan_shape
     nx = nx_rec - plan.flyback_columns
     k = plan.pattern_shape
     y0, x0 = plan.crop_start
     cy, cx = plan.crop_size
     out = np.empty((ny * nx, *k), dtype=REAL)
-    row_bytes = nx_rec * src.frame_shape[0] * src.frame_shape[1] * max(src.dtype.itemsize, 4)
-    rows_per_chunk = max(1, _CHUNK_BYTES // row_bytes)
+    rows_per_chunk = block_rows(src, plan, _CHUNK_BYTES)
 
     def where(m: int) -> str:
         iy, ix = divmod(m, nx)
@@ -180,22 +254,30 @@ def _read_patterns(src: FrameSource, plan: ScanPlan) -> np.ndarray:
         raw = raw.reshape(-1, *src.frame_shape)[:, y0 : y0 + cy, x0 : x0 + cx]
         frames = tally.add(_bin(raw.astype(REAL), plan.detector_bin), r0 * nx)
         out[r0 * nx : r1 * nx] = np.fft.ifftshift(frames, axes=(-2, -1))
+        if on_block is not None:
+            on_block(r1 / ny)
     tally.finish()
     return out
 
 
-def check_values(path: str | Path, data: DataConfig) -> None:
+def check_values(
+    path: str | Path, data: DataConfig, *, on_block: Callable[[float], None] | None = None
+) -> None:
     """Read every frame of ``path`` once, in bounded blocks, keeping none, and raise
     :class:`DatasetError` for what :func:`load_dataset` would refuse in the values: NaN/Inf,
-    a dataset that is zero throughout, empty patterns among full ones. For checking an upload
-    without the memory a load takes (and without a scan shape: frames are counted as stored).
+    a dataset that is zero throughout, empty patterns among full ones, negative values beyond
+    noise. For checking an upload without the memory a load takes (and without a scan shape:
+    frames are counted as stored). ``on_block(fraction)`` as for :func:`load_dataset`.
     """
     with open_source(path, data) as src:
         n = src.n_frames
         step = max(1, _CHUNK_BYTES // (src.frame_shape[0] * src.frame_shape[1] * 4))
         tally = _ValueTally(src, n, lambda m: f"file frame {m}", "and upload again")
         for start in range(0, n, step):
-            tally.add(src.read_frames(start, min(n, start + step)).astype(REAL), start)
+            stop = min(n, start + step)
+            tally.add(src.read_frames(start, stop).astype(REAL), start)
+            if on_block is not None:
+                on_block(stop / n)
         tally.finish()
 
 
@@ -227,7 +309,11 @@ def _positions(
 
 
 def _load(
-    src: FrameSource, data: DataConfig, experiment: ExperimentConfig, sha256: str | None
+    src: FrameSource,
+    data: DataConfig,
+    experiment: ExperimentConfig,
+    sha256: str | None,
+    on_block: Callable[[float], None] | None = None,
 ) -> Dataset:
     plan = plan_scan(src, data, require_scan=True)
     ky, kx = plan.pattern_shape
@@ -239,7 +325,7 @@ def _load(
             dataset=src.dataset_path,
         )
     _check_memory(src, plan)
-    patterns = _read_patterns(src, plan)
+    patterns = _read_patterns(src, plan, on_block)
     nominal, true = _positions(src, plan, data, experiment)
     pixel_invA = experiment.pixel_invA * plan.detector_bin
     return Dataset(
@@ -259,15 +345,23 @@ def load_dataset(
     experiment: ExperimentConfig,
     *,
     sha256: str | None = None,
+    on_block: Callable[[float], None] | None = None,
 ) -> Dataset:
     """Read ``path`` as ``data`` says, with positions from the file or the raster.
 
     Raises :class:`DatasetError` naming the dataset, frame or byte offset and the fix for every
     problem :func:`probe_file` finds, and for NaN/Inf values (how many, the first frame), empty
     patterns, non-square patterns and data too large for this machine.
+
+    Negative values: small ones are the noise of dark-subtracted detectors and are clamped to 0
+    (after binning); the dataset is refused when they hold more than 1 % of the positive mass,
+    or when a pattern that is not all zero sums to zero or less.
+
+    ``on_block(fraction)`` is called after each block of scan rows with the fraction of frames
+    read so far, in (0, 1]; whatever it raises propagates (a worker stops a load this way).
     """
     with open_source(path, data) as src:
-        return _load(src, data, experiment, sha256)
+        return _load(src, data, experiment, sha256, on_block)
 
 
 def dataset_from_simulation(sim: "Simulation", data: DataConfig | None = None) -> Dataset:

@@ -12,6 +12,17 @@ from icgd_core.io.errors import DatasetError
 __all__ = ["NPY_MAGIC", "open_npy"]
 
 NPY_MAGIC = b"\x93NUMPY"
+_HEADER_OFFSET = 8  # magic (6 bytes) + version (2): the header's length and text follow
+_MAX_DIM = 2**31  # no axis of a detector dataset is longer; larger ones are a corrupt header
+
+
+def _header_error(path: str, detail: str) -> DatasetError:
+    return DatasetError(
+        f"'{path}': the .npy header starting at byte offset {_HEADER_OFFSET} cannot be read "
+        f"({detail}); the file is truncated or corrupt: re-copy it, or save the array again "
+        "with np.save, and upload it again",
+        path=path,
+    )
 
 
 def _read_header(path: str) -> tuple[tuple[int, ...], bool, np.dtype, int]:
@@ -31,13 +42,17 @@ def _read_header(path: str) -> tuple[tuple[int, ...], bool, np.dtype, int]:
                 shape, fortran, dtype = fmt.read_array_header_1_0(fh)
             else:  # 2.0 and 3.0 differ only in the header's text encoding
                 shape, fortran, dtype = fmt.read_array_header_2_0(fh)
-        except (ValueError, OSError, SyntaxError) as exc:
-            raise DatasetError(
-                f"'{path}': the .npy header starting at byte offset 8 cannot be read ({exc}); "
-                "the file is truncated or corrupt: re-copy or re-upload it",
-                path=path,
-            ) from exc
-        return tuple(shape), bool(fortran), np.dtype(dtype), fh.tell()
+            dtype = np.dtype(dtype)
+        except Exception as exc:  # tokenize, ast, dtype, EOF errors: each means a bad header
+            raise _header_error(path, f"{type(exc).__name__}: {exc}") from exc
+        offset = fh.tell()
+    if not isinstance(shape, tuple) or not all(
+        isinstance(n, int) and not isinstance(n, bool) for n in shape
+    ):
+        raise _header_error(path, f"shape {shape!r} is not a tuple of integers")
+    if any(n < 0 or n > _MAX_DIM for n in shape):
+        raise _header_error(path, f"shape {shape} has a negative or absurd dimension")
+    return shape, bool(fortran), dtype, offset
 
 
 def open_npy(path: str, data: DataConfig) -> FrameSource:
@@ -51,9 +66,10 @@ def open_npy(path: str, data: DataConfig) -> FrameSource:
             path=path,
         )
     shape, fortran, dtype, offset = _read_header(path)
-    if dtype.hasobject:
+    if dtype.kind not in "uif" or dtype.itemsize > 8:
         raise DatasetError(
-            f"'{path}' holds Python objects (dtype {dtype}); save a numeric array with np.save",
+            f"'{path}' has dtype {dtype}, not detector intensities (need integer or real "
+            "floating point); save a numeric array with np.save",
             path=path,
         )
     size = os.path.getsize(path)

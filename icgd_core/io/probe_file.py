@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from icgd_core.config import DataConfig, DataFormat
+from icgd_core.conventions import REAL
 from icgd_core.io._source import FrameSource, check_positions, scan_shape_suggestions
 from icgd_core.io.errors import DatasetError
 from icgd_core.io.hdf5 import HDF5_SIGNATURE, open_hdf5
@@ -15,9 +16,12 @@ from icgd_core.io.npy import NPY_MAGIC, open_npy
 from icgd_core.io.zarr_store import open_zarr
 
 __all__ = [
+    "LOAD_BLOCK_BYTES",
     "DatasetInfo",
     "ScanPlan",
+    "block_rows",
     "detect_format",
+    "load_bytes",
     "open_source",
     "plan_scan",
     "probe_file",
@@ -38,6 +42,11 @@ _SUFFIXES = {
 _ZARR_MARKERS = ("zarr.json", ".zgroup", ".zarray")
 NOMINAL_NAME = "positions_nominal"
 TRUE_NAME = "positions_true"
+LOAD_BLOCK_BYTES = 64 << 20
+"""Raw bytes the loader reads at a time (whole scan rows, at least one)."""
+# Pattern-sized float32 copies a block passes through besides its float32 copy: binned,
+# value-checked (NaN zeroed, negatives clamped), ifftshifted.
+_BLOCK_PATTERN_COPIES = 3
 
 
 def _missing(path: Path) -> DatasetError:
@@ -253,6 +262,39 @@ def plan_scan(src: FrameSource, data: DataConfig, *, require_scan: bool) -> Scan
     )
 
 
+def _walk(plan: ScanPlan) -> tuple[int, int, int]:
+    """``(rows, recorded frames per row, kept frames per row)`` the loader steps through; a
+    stack without a scan shape counts as rows of one frame."""
+    if plan.recorded_scan_shape is None:
+        return plan.n_frames - plan.frame_offset, 1, 1
+    ny, nx_rec = plan.recorded_scan_shape
+    return ny, nx_rec, nx_rec - plan.flyback_columns
+
+
+def block_rows(src: FrameSource, plan: ScanPlan, block_bytes: int = LOAD_BLOCK_BYTES) -> int:
+    """Scan rows the loader reads per block: ``block_bytes`` of frames, at least one row."""
+    _, nx_rec, _ = _walk(plan)
+    ky, kx = src.frame_shape
+    row_bytes = nx_rec * ky * kx * max(src.dtype.itemsize, np.dtype(REAL).itemsize)
+    return max(1, block_bytes // row_bytes)
+
+
+def load_bytes(src: FrameSource, plan: ScanPlan, block_bytes: int = LOAD_BLOCK_BYTES) -> int:
+    """Bytes :func:`icgd_core.io.load_dataset` allocates: the kept float32 patterns (after
+    fly-back, crop and bin) plus one block's temporaries (the raw frames, their float32 copy
+    and the pattern-sized copies made while binning, checking and shifting)."""
+    rows, nx_rec, nx = _walk(plan)
+    ky, kx = src.frame_shape
+    cy, cx = plan.crop_size
+    py, px = plan.pattern_shape
+    real = np.dtype(REAL).itemsize
+    block = min(rows, block_rows(src, plan, block_bytes))
+    kept = rows * nx * py * px * real
+    raw = block * nx_rec * ky * kx * src.dtype.itemsize
+    copy = block * nx * cy * cx * real
+    return kept + raw + copy + _BLOCK_PATTERN_COPIES * block * nx * py * px * real
+
+
 @dataclass(frozen=True)
 class DatasetInfo:
     """What a cheap look at a dataset file tells."""
@@ -281,6 +323,10 @@ class DatasetInfo:
     """The file holds ``positions_true`` beside the dataset (simulated benchmarks)."""
     size_bytes: int
     """Size of the file (0 for a zarr directory)."""
+    load_bytes: int
+    """Memory :func:`icgd_core.io.load_dataset` allocates: float32 patterns after crop, bin
+    and fly-back, plus its largest per-block buffers (frames after ``data.frame_offset`` when
+    the scan shape is unknown)."""
 
     def as_dict(self) -> dict:
         """JSON-ready dict."""
@@ -322,6 +368,7 @@ def probe_file(path: str | Path, data: DataConfig) -> DatasetInfo:
             positions_in_file=has_nominal,
             true_positions_in_file=has_true,
             size_bytes=src.size_bytes,
+            load_bytes=load_bytes(src, plan),
         )
 
 

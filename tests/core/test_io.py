@@ -1,6 +1,7 @@
 """Dataset I/O: round trips for every format, the load options, and a clear error per bad input."""
 
 import json
+import tracemalloc
 
 import h5py
 import numpy as np
@@ -366,15 +367,24 @@ def test_wrong_rank_dtype_and_absurd_detectors(tmp_path, array, expected):
     assert expected in _error(h5, DataConfig(scan_shape=(2, 2)))
 
 
-def test_absurd_frame_counts_and_sizes(tmp_path):
+def test_absurd_frame_counts_and_sizes(sim, tmp_path, monkeypatch):
     path = tmp_path / "huge.h5"
     with h5py.File(path, "w") as f:  # chunked and never written: the file stays small
         f.create_dataset("datacube", shape=(2**27, 16, 16), dtype="f4", chunks=(1, 16, 16))
         f.create_dataset("big", shape=(2**18, 256, 64, 64), dtype="f4", chunks=(1, 1, 64, 64))
     assert "claims 134217728 frames" in _error(path, DataConfig(scan_shape=(2**13, 2**14)))
     message = _error(path, DataConfig(dataset_path="big"))
-    assert "loading needs 1024.0 GiB" in message
+    assert "67108864 of 67108864 chunks were never written" in message
+    assert "declares 1024.0 GiB but stores 0 bytes" in message
+    # a dataset larger than the machine: the loader's own estimate, patterns plus one block
+    cube = write_simulation_h5(sim, tmp_path / "sim.h5")
+    need = probe_file(cube, DataConfig()).load_bytes
+    monkeypatch.setattr(load_module, "physical_memory_bytes", lambda: need - 1)
+    message = _error(cube)
+    assert f"loading needs {need / 2**30:.1f} GiB (256 patterns of 48×48 float32" in message
     assert "detector_bin" in message
+    monkeypatch.setattr(load_module, "physical_memory_bytes", lambda: need)
+    load_dataset(cube, DataConfig(), EXPERIMENT)
 
 
 def test_nan_inf_and_empty_patterns(counts, tmp_path):
@@ -469,7 +479,7 @@ def test_hdf5_data_outside_the_file_is_refused(sim, tmp_path):
             dtype="f4",
             external=[(str(raw), 0, h5py.h5f.UNLIMITED)],
         )
-    assert "outside the file" in _error(external)
+    assert "outside the uploaded file" in _error(external)
 
 
 def test_corrupt_zarr_chunk_names_the_frames(sim, tmp_path):
@@ -501,3 +511,56 @@ def test_simulated_file_roundtrip_through_simulate_cli_layout(tmp_path):
         np.testing.assert_array_equal(f["errors/line_A"][()], a.errors.line_A)
         assert f.attrs["rms_nominal_error_A"] > 0
     assert not any(p.name.endswith(".tmp") for p in tmp_path.iterdir())
+
+
+# ---- the loader's memory and its progress -----------------------------------------------------
+def test_load_bytes_counts_the_patterns_and_one_blocks_buffers(counts, tmp_path):
+    frames = _frames(counts).astype(np.uint16)
+    rows = frames.reshape(16, 16, K, K)
+    flyback = np.concatenate([rows, rows[:, :2]], axis=1).reshape(-1, K, K)
+    path = tmp_path / "stack.npy"
+    np.save(path, np.concatenate([np.full((3, K, K), 7, np.uint16), flyback]))
+    data = DataConfig(
+        scan_shape=(16, 18), frame_offset=3, flyback_columns=2, detector_crop_px=32, detector_bin=2
+    )
+    info = probe_file(path, data)
+    kept = 256 * 16 * 16 * 4  # float32 patterns after fly-back, crop and bin
+    raw = 16 * 18 * K * K * 2  # one block (all 16 rows fit 64 MiB) of stored uint16 frames
+    copy = 256 * 32 * 32 * 4  # its float32 copy, cropped
+    assert info.load_bytes == kept + raw + copy + 3 * kept
+    assert info.as_dict()["load_bytes"] == info.load_bytes
+    # without a scan shape every frame after the offset counts
+    stack = probe_file(path, DataConfig(frame_offset=3))
+    assert stack.load_bytes >= 288 * K * K * 4
+    # the estimate bounds what loading really allocates
+    tracemalloc.start()
+    try:
+        load_dataset(path, data, EXPERIMENT)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert kept <= peak <= info.load_bytes + (1 << 20)
+
+
+def test_on_block_reports_progress_and_can_stop_a_load(sim, tmp_path, monkeypatch):
+    path = tmp_path / "cube.npy"
+    np.save(path, np.asarray(sim.patterns))
+    monkeypatch.setattr(load_module, "_CHUNK_BYTES", 1)  # one scan row per block
+    seen: list[float] = []
+    load_dataset(path, DataConfig(), EXPERIMENT, on_block=seen.append)
+    assert seen == [pytest.approx((i + 1) / 16) for i in range(16)]
+    seen.clear()
+    check_values(path, DataConfig(), on_block=seen.append)
+    assert seen == [pytest.approx((i + 1) / 256) for i in range(256)]
+
+    class Cancelled(Exception):
+        pass
+
+    def stop_at_half(fraction: float) -> None:
+        if fraction >= 0.5:
+            raise Cancelled
+
+    with pytest.raises(Cancelled):
+        load_dataset(path, DataConfig(), EXPERIMENT, on_block=stop_at_half)
+    with pytest.raises(Cancelled):
+        check_values(path, DataConfig(), on_block=stop_at_half)
