@@ -20,7 +20,12 @@ from typing import Any
 
 import numpy as np
 
-from icgd_core.calibration import apply_to_patterns, apply_to_positions, calibrate
+from icgd_core.calibration import (
+    CalibrationUndetermined,
+    apply_to_patterns,
+    apply_to_positions,
+    calibrate,
+)
 from icgd_core.checkpoint import Checkpoint
 from icgd_core.config import (
     LowFrequencySource,
@@ -100,18 +105,26 @@ def _initial_checkpoint(
     calibration: dict[str, Any] | None = None
     transposed = False
     if config.calibration.enabled:
-        result = calibrate(
-            patterns,
-            dataset.scan_shape,
-            nominal,
-            config.experiment.scan_step_A,
-            config.experiment.pixel_invA * config.data.detector_bin,
-            config.calibration,
-        )
-        calibrated = apply_to_positions(nominal, nominal.mean(axis=0), result)
-        patterns = apply_to_patterns(patterns, result)
-        transposed = bool(result.transpose_detected)
-        calibration = result.as_dict()
+        try:
+            result = calibrate(
+                patterns,
+                dataset.scan_shape,
+                nominal,
+                config.experiment.scan_step_A,
+                config.experiment.pixel_invA * config.data.detector_bin,
+                config.calibration,
+                experiment=config.experiment,
+                # Its own stream, so the engine's (seeded below) is the same with or without.
+                rng=np.random.default_rng((config.seed, 1)),
+            )
+        except CalibrationUndetermined as exc:  # the data cannot say: keep the nominal raster
+            calibration = {"applied": False, "reason": f"declined, nominal raster kept: {exc}"}
+        else:
+            calibration = result.as_dict()
+            if result.applied:  # else the nominal raster and the patterns as they are
+                calibrated = apply_to_positions(nominal, nominal.mean(axis=0), result)
+                patterns = apply_to_patterns(patterns, result)
+                transposed = bool(result.transpose_detected)
         if callback is not None:
             callback(
                 ProgressReport(Stage.CALIBRATION, 1, 1, 0, _total(config), float("nan"),

@@ -1,8 +1,8 @@
 """Stage 0: the global scan affine from the diffraction centre of mass (DESIGN.md §4.5).
 
 :func:`calibrate` measures the CoM maps, fits ``B = A⁻¹`` up to a real factor (Jacobian or
-Fourier variant, see :mod:`.jacobian` and :mod:`.fourier`), and fixes what the CoM cannot
-see directly:
+Fourier variant, see :mod:`.jacobian` and :mod:`.fourier`), fixes what the CoM cannot see
+directly, and then decides whether the result is good enough to use:
 
 - **Handedness.** Symmetry of ``J B`` is a statement in the detector frame. If the detector
   axes are swapped relative to the scan axes, the measured CoM is ``P c`` (``P`` the swap)
@@ -15,15 +15,30 @@ see directly:
 - **Scale.** Gradient fields stay gradient fields under any scaling, so the scale comes
   from Ning's assumption that the fast-scan (x) step is right: ``|A e_x| = scan_step_A``.
   An error of the fast step itself (an isotropic scale error) is invisible here.
-- **Sign (180°).** ``A`` and ``−A`` fit equally well. ``Aᵀ c(u)`` is the gradient of the
-  probe-smoothed phase ``Φ(A u)`` in scan coordinates; its integral (iCoM) must show atom
-  columns as positive peaks (an electron's phase shift in a specimen is positive), so the
-  sign that gives the iCoM a positive skewness is kept. This needs atomic contrast with a
-  fairly flat background (thin, in-focus, atom-resolved data).
+- **Sign (180°).** ``A`` and ``−A`` fit the CoM equally at any focus. The rule that holds at
+  any defocus is a short ePIE fit of both signs with the configured probe (it is not its own
+  conjugate reflection unless in focus), and in focus the positivity of the reconstructed
+  phase; see :mod:`.sign` for the derivation. Without the experiment (``experiment=None``,
+  or :func:`calibrate_com`) only the old rule is left, positive iCoM skewness, which assumes
+  in-focus data and declines when the skewness is not clear.
+- **Decision.** The estimate is applied only if every check passes, else the nominal raster
+  is kept and ``reason`` says why (``applied``/``reason`` on the result): the CoM stands
+  above its shot noise (counted data, :func:`.com.com_shot_noise`); the fit's smallest
+  singular value is clear of the next (``residual_ratio``); the sign is determined; the
+  bootstrap uncertainty (:mod:`.uncertainty`), times a coverage factor, is within the
+  tolerance a calibrated raster must meet; and the correction is significant against that
+  uncertainty. A calibration that can make positions worse is worse than none: an affine
+  that is left alone here is still found by the iterative affine constraint of stage 2.
+
+Data that cannot be fitted at all (vacuum, no gradient field, a degenerate fit) raise
+:class:`CalibrationUndetermined`, a :class:`CalibrationError` the workflow records as a
+declined calibration; inconsistent inputs raise a plain :class:`CalibrationError`.
 
 ``matrix`` is in the row-vector convention of PtyRAD / PtychoShelves (see :mod:`.decompose`):
 ``offsets_calibrated = offsets_nominal @ matrix`` for ``(y, x)`` offsets in Å from a common
-centre; positions are in the detector's frame, the frame the reconstruction uses.
+centre; positions are in the detector's frame, the frame the reconstruction uses. It holds
+the estimate even when it is not applied; :attr:`CalibrationResult.applied_matrix` is what
+:func:`apply_to_positions` uses (the identity when declined).
 """
 
 from __future__ import annotations
@@ -34,20 +49,28 @@ from typing import Any
 
 import numpy as np
 
-from icgd_core.calibration.com import com_maps
+from icgd_core.calibration.com import com_maps, com_shot_noise
 from icgd_core.calibration.decompose import (
     AffineParameters,
     compose_affine,
     fit_affine_parameters,
 )
 from icgd_core.calibration.fourier import fit_inverse_affine_fourier
-from icgd_core.calibration.jacobian import InverseAffineFit, com_jacobian, fit_inverse_affine
-from icgd_core.config import CalibrationConfig, CalibrationMethod
+from icgd_core.calibration.jacobian import (
+    InverseAffineFit,
+    com_jacobian,
+    jacobian_rows,
+    robust_null_vector,
+)
+from icgd_core.calibration.sign import SignEvidence, epie_sign_trial, resolve_sign, skewness
+from icgd_core.calibration.uncertainty import AffineUncertainty, affine_spread, bootstrap_inverse
+from icgd_core.config import CalibrationConfig, CalibrationMethod, ExperimentConfig
 
 __all__ = [
     "CalibrationDiagnostics",
     "CalibrationError",
     "CalibrationResult",
+    "CalibrationUndetermined",
     "apply_to_patterns",
     "apply_to_positions",
     "calibrate",
@@ -67,10 +90,41 @@ _SMOOTHING_STEPS = 1.0
 _MAX_CURL_RATIO = 0.5
 # CoM variation (in detector pixels) below which the maps are flat (vacuum, float rounding).
 _MIN_COM_VARIATION_PX = 1e-4
+# CoM signal (RMS variation, shot noise removed) over its RMS shot noise below which the maps
+# are mostly noise; the Jacobian, a derivative of them, is noisier still.
+_MIN_COM_SNR = 3.0
+# Smallest over second-smallest singular value above which B is only loosely pinned down
+# (clean simulated MoS2 < 0.01; jitter, flags, skips or 1e4–1e6 e/Å²: 0.03–0.1).
+_MAX_RESIDUAL_RATIO = 0.3
+# Bootstrap: replicates (the spread's own relative precision is ≈ 1/√(2·100) = 7 %) and tile
+# side in scan steps (twice the ~2-step correlation length of the smoothed derivatives).
+_BOOTSTRAP_REPLICATES = 100
+_BOOTSTRAP_TILE_STEPS = 4
+# Replicates allowed to give no affine (a mirror or a singular fit) before the fit counts as
+# undetermined.
+_MAX_FAILED_FRACTION = 0.05
+# The tolerance a calibrated raster must meet to be applied (issue #11: rotation 0.3°,
+# stretch and shear 0.5 %), and the factor on the bootstrap spread that must fit inside it
+# (true error / spread: RMS ≈ 1, at most 2.5 on simulated scans, see .uncertainty).
+_TOLERANCE_ROTATION_DEG = 0.3
+_TOLERANCE_LINEAR = 0.005
+_COVERAGE = 3.0
+# The correction (RMS displacement of the scan points, Å) must exceed its own bootstrap
+# uncertainty this many times to be applied.
+_MIN_SIGNIFICANCE = 3.0
+# Seed of the generator used when the caller gives none (bootstrap, trial batch order).
+_DEFAULT_SEED = 20230711
 
 
 class CalibrationError(ValueError):
     """The data cannot be calibrated; the message says why and what to do."""
+
+
+class CalibrationUndetermined(CalibrationError):
+    """The data do not determine the affine (no contrast, no gradient field, degenerate fit).
+
+    Not the user's mistake: the workflow keeps the nominal raster and records the message.
+    """
 
 
 @dataclass(frozen=True)
@@ -78,14 +132,18 @@ class CalibrationDiagnostics:
     """How well the data determined the affine.
 
     ``residual_ratio``: smallest / second-smallest singular value of the stacked equations
-    (< 0.01 on clean simulated MoS2, ≈ 0.1 with scan noise); ``curl_ratio``: RMS curl over
-    RMS divergence of ``Aᵀ c`` smoothed over one scan step (≈ 0.002 clean, 0.1–0.25 with
-    scan noise; above 0.5 calibration refuses); ``icom_skewness``: skewness of the iCoM with the
-    chosen sign (≈ 1 for MoS2; near 0 the 180° choice is unreliable); ``n_equations``: rows
-    in the fit; ``decomposition_misfit``: max |compose(decomposition) − matrix| / max |matrix|,
-    ~1e-16 where the parameters are exact; larger next to the fold of the parametrisation
+    (< 0.01 on clean simulated MoS2, ≈ 0.1 with scan noise; above 0.3 calibration declines);
+    ``curl_ratio``: RMS curl over RMS divergence of ``Aᵀ c`` smoothed over one scan step
+    (≈ 0.002 clean, 0.1–0.25 with scan noise; above 0.5 calibration refuses);
+    ``icom_skewness``: skewness of the iCoM with the chosen sign (≈ 1 for in-focus MoS2; near
+    0 defocused, where it does not decide); ``n_equations``: rows in the fit;
+    ``decomposition_misfit``: max |compose(decomposition) − matrix| / max |matrix|, ~1e-16
+    where the parameters are exact; larger next to the fold of the parametrisation
     (rotations near ±45°, ±135°, see :mod:`.decompose`), where they are only the nearest
-    member and ill-conditioned: use ``matrix`` there.
+    member and ill-conditioned: use ``matrix`` there. ``shot_noise_invA``: RMS Poisson noise
+    of a CoM component (none: not counted data); ``com_snr``: CoM signal over that noise
+    (none: noise-free); ``correction_rms_A``: RMS displacement of the scan points the
+    estimate would apply.
     """
 
     method: CalibrationMethod
@@ -94,50 +152,78 @@ class CalibrationDiagnostics:
     icom_skewness: float
     n_equations: int
     decomposition_misfit: float
+    shot_noise_invA: float | None = None
+    com_snr: float | None = None
+    correction_rms_A: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
 class CalibrationResult:
-    """The calibrated scan affine.
+    """The calibrated scan affine, and whether to use it.
 
-    ``matrix``: 2×2 float64 (read-only), ``offsets_calibrated = offsets_nominal @ matrix``,
-    (y, x) in Å; ``decomposition``: its PtychoShelves parameters (exact unless
+    ``matrix``: 2×2 float64 (read-only), the estimate, ``offsets_calibrated = offsets_nominal
+    @ matrix``, (y, x) in Å; ``decomposition``: its PtychoShelves parameters (exact unless
     ``diagnostics.decomposition_misfit`` says otherwise); ``transpose_detected``: the
     detector axes are swapped relative to the scan and the patterns must be transposed
-    (:func:`apply_to_patterns`) before reconstructing with these positions.
+    (:func:`apply_to_patterns`) before reconstructing with these positions; ``applied``:
+    the checks passed and the estimate is to be used (else keep the nominal raster and the
+    patterns as they are); ``reason``: why, in words; ``uncertainty``: the bootstrap spread;
+    ``sign``: how the 180° sign was chosen.
     """
 
     matrix: np.ndarray
     decomposition: AffineParameters
     transpose_detected: bool
     diagnostics: CalibrationDiagnostics
+    applied: bool = True
+    reason: str = ""
+    uncertainty: AffineUncertainty | None = None
+    sign: SignEvidence | None = None
+
+    @property
+    def applied_matrix(self) -> np.ndarray:
+        """``matrix`` if applied, else the identity (the nominal raster)."""
+        return self.matrix if self.applied else np.eye(2)
 
     def as_dict(self) -> dict[str, Any]:
-        """JSON-ready summary (for result attributes)."""
+        """JSON-ready summary (for result attributes): the decision and its evidence."""
         d = self.diagnostics
         return {
+            "applied": bool(self.applied),
+            "reason": self.reason,
             "convention": "offsets_calibrated = offsets_nominal @ matrix; rows (y, x) in Å",
             "matrix": self.matrix.tolist(),
             "decomposition": self.decomposition.as_dict(),
             "transpose_detected": bool(self.transpose_detected),
+            "uncertainty": None if self.uncertainty is None else self.uncertainty.as_dict(),
+            "sign": None if self.sign is None else self.sign.as_dict(),
             "diagnostics": {
                 "method": d.method.value,
-                "residual_ratio": d.residual_ratio,
-                "curl_ratio": d.curl_ratio,
-                "icom_skewness": d.icom_skewness,
+                "residual_ratio": _finite(d.residual_ratio),
+                "curl_ratio": _finite(d.curl_ratio),
+                "icom_skewness": _finite(d.icom_skewness),
                 "n_equations": d.n_equations,
-                "decomposition_misfit": d.decomposition_misfit,
+                "decomposition_misfit": _finite(d.decomposition_misfit),
+                "shot_noise_invA": _finite(d.shot_noise_invA),
+                "com_snr": _finite(d.com_snr),
+                "correction_rms_A": _finite(d.correction_rms_A),
             },
         }
 
 
-def _fit(com: np.ndarray, method: CalibrationMethod) -> InverseAffineFit:
+def _finite(value: float | None) -> float | None:
+    """``value`` as a float, or none if absent or not finite (JSON has no NaN)."""
+    return float(value) if value is not None and math.isfinite(value) else None
+
+
+def _fit(com: np.ndarray, jacobian_fit: InverseAffineFit, method: CalibrationMethod):
+    """The fit of ``method``; the Jacobian one is always made (the bootstrap resamples it)."""
     if method is CalibrationMethod.JACOBIAN:
-        return fit_inverse_affine(com, smoothing_steps=_SMOOTHING_STEPS)
+        return jacobian_fit
     elif method is CalibrationMethod.FOURIER:
         return fit_inverse_affine_fourier(com)
     else:
-        raise ValueError(f"calibration.method: unknown method {method!r}")
+        raise CalibrationError(f"calibration.method: unknown method {method!r}")
 
 
 def _integrate_gradient(grad: np.ndarray) -> np.ndarray:
@@ -153,12 +239,6 @@ def _integrate_gradient(grad: np.ndarray) -> np.ndarray:
     spectrum = (ky * np.fft.fft2(gy_ext) + kx * np.fft.fft2(gx_ext)) / (2j * np.pi * k2)
     spectrum[0, 0] = 0.0
     return np.fft.ifft2(spectrum).real[:ny, :nx]
-
-
-def _skewness(values: np.ndarray) -> float:
-    v = values.ravel() - values.mean()
-    sd = math.sqrt(float(np.mean(v**2)))
-    return float(np.mean(v**3)) / sd**3 if sd > 0 else 0.0
 
 
 def _curl_ratio(grad: np.ndarray) -> float:
@@ -212,63 +292,199 @@ def _check_inputs(
     return positions, ny, nx
 
 
+def _signal_to_noise(com: np.ndarray, shot_noise_invA: float | None) -> float | None:
+    """RMS CoM variation per component, shot noise removed, over the shot noise."""
+    if shot_noise_invA is None:
+        return None
+    variance = float(np.mean((com - com.mean(axis=(0, 1))) ** 2))
+    signal2 = max(variance - shot_noise_invA**2, 0.0)
+    return math.sqrt(signal2) / shot_noise_invA if shot_noise_invA > 0 else math.inf
+
+
+def _index_affine(inverse: np.ndarray, transposed: bool, scan_step_A: float) -> np.ndarray:
+    """``A`` (Å per step, detector frame, candidate sign) from a fitted ``B``."""
+    a_idx = np.linalg.inv(inverse)
+    if transposed:
+        a_idx = _SWAP @ a_idx
+    return a_idx * (scan_step_A / np.linalg.norm(a_idx[:, 1]))
+
+
+def _decide(
+    sign: SignEvidence,
+    uncertainty: AffineUncertainty,
+    diagnostics: CalibrationDiagnostics,
+) -> tuple[bool, str]:
+    """Apply or not, and why (every failed check, in the order of the module docstring)."""
+    failed = []
+    snr = diagnostics.com_snr
+    if snr is not None and snr < _MIN_COM_SNR:
+        failed.append(
+            f"the CoM signal is {snr:.1f}× its shot noise ({diagnostics.shot_noise_invA:.2g} "
+            f"1/Å), below {_MIN_COM_SNR:g}: too little contrast for the dose"
+        )
+    if not diagnostics.residual_ratio <= _MAX_RESIDUAL_RATIO:
+        failed.append(
+            f"the fit's residual ratio {diagnostics.residual_ratio:.2f} exceeds "
+            f"{_MAX_RESIDUAL_RATIO:g}: the CoM does not pin the affine down"
+        )
+    if sign.sign == 0:
+        failed.append(sign.reason)
+    u = uncertainty
+    if u.failed_fraction > _MAX_FAILED_FRACTION:
+        failed.append(f"{100 * u.failed_fraction:.0f} % of the bootstrap resamples give no affine")
+    if _COVERAGE * u.rotation_deg > _TOLERANCE_ROTATION_DEG or _COVERAGE * u.linear > (
+        _TOLERANCE_LINEAR
+    ):
+        failed.append(
+            f"the uncertainty (rotation ±{u.rotation_deg:.2g}°, stretch ±"
+            f"{100 * max(u.stretch_y, u.stretch_x):.2g} %, shear ±{100 * u.shear:.2g} %; "
+            f"×{_COVERAGE:g}) exceeds the tolerance ({_TOLERANCE_ROTATION_DEG:g}°, "
+            f"{100 * _TOLERANCE_LINEAR:g} %)"
+        )
+    correction = diagnostics.correction_rms_A
+    if not correction >= _MIN_SIGNIFICANCE * u.position_rms_A:
+        failed.append(
+            f"the correction ({correction:.3g} Å RMS) is not significant against its "
+            f"uncertainty ({u.position_rms_A:.2g} Å RMS; need ×{_MIN_SIGNIFICANCE:g})"
+        )
+    if failed:
+        return False, "declined, nominal raster kept: " + "; ".join(failed)
+    return True, (
+        f"applied: correction {correction:.3g} Å RMS, {correction / u.position_rms_A:.0f}× its "
+        f"uncertainty; rotation ±{u.rotation_deg:.2g}°, stretch ±"
+        f"{100 * max(u.stretch_y, u.stretch_x):.2g} %, shear ±{100 * u.shear:.2g} %; sign by "
+        f"{sign.rule}"
+    )
+
+
+def _calibrate(
+    com: np.ndarray,
+    positions: np.ndarray,
+    scan_step_A: float,
+    method: CalibrationMethod,
+    rng: np.random.Generator,
+    *,
+    patterns: np.ndarray | None = None,
+    pixel_invA: float | None = None,
+    experiment: ExperimentConfig | None = None,
+    shot_noise_invA: float | None = None,
+) -> CalibrationResult:
+    """The shared body of :func:`calibrate` and :func:`calibrate_com`."""
+    ny, nx = com.shape[:2]
+    raster = _raster_matrix(positions, ny, nx, scan_step_A)
+    try:
+        rows = jacobian_rows(com, smoothing_steps=_SMOOTHING_STEPS)
+        jacobian_fit = robust_null_vector(rows.reshape(-1, 4))
+        fit = _fit(com, jacobian_fit, method)
+    except CalibrationError:
+        raise
+    except ValueError as exc:
+        raise CalibrationUndetermined(str(exc)) from exc
+    s = fit.singular_values
+    det_ratio = float(np.linalg.det(fit.inverse))  # |B|_F = 1
+    if not s[2] > 1e-9 * s[0] or abs(det_ratio) < _MIN_DET_RATIO:
+        raise CalibrationUndetermined(
+            "calibration: the CoM maps do not determine the scan affine (no atomic contrast, "
+            f"or too few directions: singular values {s.tolist()}); disable calibration"
+        )
+    transposed = det_ratio < 0
+    c = com[..., ::-1] if transposed else com
+    a_idx = _index_affine(fit.inverse, transposed, scan_step_A)
+    grad = c @ a_idx
+    curl_ratio = _curl_ratio(grad)
+    if not curl_ratio <= _MAX_CURL_RATIO:
+        raise CalibrationUndetermined(
+            f"calibration: the CoM maps are no gradient field under the best affine (curl "
+            f"ratio {curl_ratio:.2f} > {_MAX_CURL_RATIO}): no atomic contrast, too much noise, "
+            "or not a thin specimen; disable calibration"
+        )
+    icom_skew = skewness(_integrate_gradient(grad))
+    candidate = np.linalg.solve(raster, a_idx.T)
+    trial = None
+    if experiment is not None and patterns is not None and pixel_invA is not None:
+        trial_patterns = np.swapaxes(patterns, -1, -2) if transposed else patterns
+        trial = epie_sign_trial(
+            trial_patterns, (ny, nx), positions, candidate, pixel_invA, experiment, rng
+        )
+    sign = resolve_sign(icom_skew, trial)
+    factor = -1.0 if sign.sign < 0 else 1.0
+    matrix = factor * candidate
+    try:
+        decomposition = fit_affine_parameters(matrix)
+    except ValueError as exc:
+        raise CalibrationUndetermined(
+            f"calibration: fitted matrix {matrix.tolist()}: {exc}"
+        ) from exc
+    misfit = float(np.abs(compose_affine(decomposition) - matrix).max() / np.abs(matrix).max())
+
+    def to_matrix(inverse: np.ndarray) -> np.ndarray | None:
+        if (float(np.linalg.det(inverse)) < 0) != transposed:
+            return None  # the resample flips the handedness: no affine of this scan
+        a = _index_affine(inverse, transposed, scan_step_A)
+        return np.linalg.solve(raster, factor * a.T)
+
+    replicates, n_tiles = bootstrap_inverse(
+        rows,
+        fit.inverse,  # the sign the replicates take (the Fourier fit's may be the opposite)
+        rng,
+        replicates=_BOOTSTRAP_REPLICATES,
+        tile_steps=_BOOTSTRAP_TILE_STEPS,
+    )
+    offsets = positions - positions.mean(axis=0)
+    # For the Fourier method the spread of the Jacobian replicates about the Fourier estimate
+    # holds both the Jacobian's scatter and the two methods' disagreement.
+    uncertainty = affine_spread(
+        matrix,
+        replicates,
+        to_matrix,
+        offsets,
+        n_tiles=n_tiles,
+        n_requested=_BOOTSTRAP_REPLICATES,
+    )
+    diagnostics = CalibrationDiagnostics(
+        method=method,
+        residual_ratio=fit.residual_ratio,
+        curl_ratio=curl_ratio,
+        icom_skewness=factor * icom_skew,
+        n_equations=fit.n_equations,
+        decomposition_misfit=misfit,
+        shot_noise_invA=shot_noise_invA,
+        com_snr=_signal_to_noise(com, shot_noise_invA),
+        correction_rms_A=float(np.sqrt(np.mean(np.sum((offsets @ (matrix - np.eye(2))) ** 2, 1)))),
+    )
+    applied, reason = _decide(sign, uncertainty, diagnostics)
+    matrix.setflags(write=False)
+    return CalibrationResult(
+        matrix,
+        decomposition,
+        bool(transposed),
+        diagnostics,
+        applied=applied,
+        reason=reason,
+        uncertainty=uncertainty,
+        sign=sign,
+    )
+
+
 def calibrate_com(
     com: np.ndarray,
     positions_nominal_A: np.ndarray,
     scan_step_A: float,
     method: CalibrationMethod,
+    *,
+    rng: np.random.Generator | None = None,
 ) -> CalibrationResult:
-    """:func:`calibrate` from CoM maps ``(Ny, Nx, 2)`` (1/Å, detector axes) instead of patterns."""
+    """:func:`calibrate` from CoM maps ``(Ny, Nx, 2)`` (1/Å, detector axes) instead of patterns.
+
+    Without patterns there is neither an ePIE sign trial nor a shot-noise estimate: the sign
+    comes from the iCoM skewness, which assumes in-focus data (module docstring).
+    """
     c = np.asarray(com, dtype=np.float64)
     if c.ndim != 3 or c.shape[2] != 2:
         raise CalibrationError(f"com: expected (Ny, Nx, 2), got shape {c.shape}")
-    positions, ny, nx = _check_inputs(positions_nominal_A, c.shape[:2], scan_step_A)
-    raster = _raster_matrix(positions, ny, nx, scan_step_A)
-    try:
-        fit = _fit(c, method)
-    except ValueError as exc:
-        raise CalibrationError(str(exc)) from exc
-    s = fit.singular_values
-    inverse = fit.inverse
-    det_ratio = float(np.linalg.det(inverse))  # |B|_F = 1
-    if not s[2] > 1e-9 * s[0] or abs(det_ratio) < _MIN_DET_RATIO:
-        raise CalibrationError(
-            "calibration: the CoM maps do not determine the scan affine (no atomic contrast, "
-            f"or too few directions: singular values {s.tolist()}); disable calibration"
-        )
-    transposed = det_ratio < 0
-    a_idx = np.linalg.inv(inverse)
-    if transposed:
-        a_idx = _SWAP @ a_idx
-        c = c[..., ::-1]
-    a_idx *= scan_step_A / np.linalg.norm(a_idx[:, 1])
-    grad = c @ a_idx
-    curl_ratio = _curl_ratio(grad)
-    if not curl_ratio <= _MAX_CURL_RATIO:
-        raise CalibrationError(
-            f"calibration: the CoM maps are no gradient field under the best affine (curl "
-            f"ratio {curl_ratio:.2f} > {_MAX_CURL_RATIO}): no atomic contrast, too much noise, "
-            "or not a thin in-focus specimen; disable calibration"
-        )
-    skew = _skewness(_integrate_gradient(grad))
-    if skew < 0:
-        a_idx, skew = -a_idx, -skew
-    matrix = np.linalg.solve(raster, a_idx.T)
-    try:
-        decomposition = fit_affine_parameters(matrix)
-    except ValueError as exc:
-        raise CalibrationError(f"calibration: fitted matrix {matrix.tolist()}: {exc}") from exc
-    matrix.setflags(write=False)
-    misfit = float(np.abs(compose_affine(decomposition) - matrix).max() / np.abs(matrix).max())
-    diagnostics = CalibrationDiagnostics(
-        method=method,
-        residual_ratio=fit.residual_ratio,
-        curl_ratio=curl_ratio,
-        icom_skewness=skew,
-        n_equations=fit.n_equations,
-        decomposition_misfit=misfit,
-    )
-    return CalibrationResult(matrix, decomposition, bool(transposed), diagnostics)
+    positions, _, _ = _check_inputs(positions_nominal_A, c.shape[:2], scan_step_A)
+    rng = np.random.default_rng(_DEFAULT_SEED) if rng is None else rng
+    return _calibrate(c, positions, scan_step_A, method, rng)
 
 
 def calibrate(
@@ -278,15 +494,22 @@ def calibrate(
     scan_step_A: float,
     pixel_invA: float,
     config: CalibrationConfig,
+    *,
+    experiment: ExperimentConfig | None = None,
+    rng: np.random.Generator | None = None,
 ) -> CalibrationResult:
-    """The global scan affine from the patterns' centre of mass (module docstring).
+    """The global scan affine from the patterns' centre of mass, and whether to apply it.
 
     ``patterns``: ``(N, K, K)`` or ``(Ny, Nx, K, K)`` intensities, zero frequency at pixel
     ``(0, 0)`` (the loaded layout), scan order row-major; ``scan_shape``: ``(Ny, Nx)``;
     ``positions_nominal_A``: ``(N, 2)`` the nominal raster, (y, x) Å; ``scan_step_A``: the
     fast-axis step, taken as right; ``pixel_invA``: detector pixel in 1/Å; ``config``: the
-    method (``config.enabled`` is the caller's switch; this always calibrates). Raises
-    :class:`CalibrationError` when the data cannot determine the affine.
+    method (``config.enabled`` is the caller's switch; this always calibrates);
+    ``experiment``: energy, aperture and aberrations of the probe, for the sign trial that
+    holds at any defocus (none: the data are taken as in focus); ``rng``: bootstrap and
+    trial order (none: a fixed seed). Raises :class:`CalibrationError` for inconsistent
+    inputs and :class:`CalibrationUndetermined` when the data cannot determine the affine;
+    otherwise the result says in ``applied`` / ``reason`` whether to use it.
     """
     positions, ny, nx = _check_inputs(positions_nominal_A, scan_shape, scan_step_A)
     try:
@@ -295,33 +518,49 @@ def calibrate(
         raise CalibrationError(str(exc)) from exc
     variation_px = float(np.sqrt(np.mean((com - com.mean(axis=(0, 1))) ** 2))) / pixel_invA
     if variation_px < _MIN_COM_VARIATION_PX:
-        raise CalibrationError(
+        raise CalibrationUndetermined(
             f"patterns: the centre of mass does not vary over the scan (RMS {variation_px:.1e} "
             "detector pixels): vacuum or no specimen contrast; disable calibration"
         )
-    return calibrate_com(com, positions, scan_step_A, config.method)
+    noise = com_shot_noise(patterns, (ny, nx), pixel_invA)
+    rng = np.random.default_rng(_DEFAULT_SEED) if rng is None else rng
+    return _calibrate(
+        com,
+        positions,
+        scan_step_A,
+        config.method,
+        rng,
+        patterns=patterns,
+        pixel_invA=pixel_invA,
+        experiment=experiment,
+        shot_noise_invA=noise,
+    )
 
 
 def apply_to_positions(
     positions_nominal_A: np.ndarray, centre_A: np.ndarray, result: CalibrationResult
 ) -> np.ndarray:
-    """Calibrated positions ``centre + (nominal − centre) @ matrix``, (N, 2) float64 Å."""
+    """Calibrated positions ``centre + (nominal − centre) @ result.applied_matrix``, (N, 2) Å.
+
+    A declined result gives the nominal positions back (as a new array).
+    """
     positions = np.asarray(positions_nominal_A, dtype=np.float64)
     centre = np.asarray(centre_A, dtype=np.float64)
     if positions.ndim != 2 or positions.shape[1] != 2:
         raise ValueError(f"positions_nominal_A: expected (N, 2), got shape {positions.shape}")
     if centre.shape != (2,):
         raise ValueError(f"centre_A: expected (y, x), got shape {centre.shape}")
-    return centre + (positions - centre) @ result.matrix
+    return centre + (positions - centre) @ result.applied_matrix
 
 
 def apply_to_patterns(patterns: np.ndarray, result: CalibrationResult) -> np.ndarray:
-    """The patterns with their detector axes swapped if ``result.transpose_detected``.
+    """The patterns with their detector axes swapped if the result is applied and transposed.
 
-    Returns a new C-contiguous array when transposing, the input itself otherwise. Works for
-    either layout (zero frequency at ``(0, 0)`` or at ``(K//2, K//2)``, square detector).
+    Returns a new C-contiguous array when transposing, the input itself otherwise (a declined
+    result leaves the patterns as they are). Works for either layout (zero frequency at
+    ``(0, 0)`` or at ``(K//2, K//2)``, square detector).
     """
-    if not result.transpose_detected:
+    if not (result.transpose_detected and result.applied):
         return patterns
     data = np.asarray(patterns)
     if data.ndim < 2 or data.shape[-1] != data.shape[-2]:

@@ -3,8 +3,14 @@
 For a thin phase object the CoM of the whole pattern is
 ``(1/2π) ∫ |P(r − r_p)|² ∇φ(r) dr / ∫ |P|²`` (spatial frequencies in cycles/Å, numpy's FFT
 sign): the gradient of the probe-smoothed phase at the probe position, pointing up the
-phase, towards atom columns. A bright-field mask (``mask_radius_invA``) keeps only the disc,
-which cuts shot noise from the dark field at the price of exactness.
+phase, towards atom columns. This holds at any defocus (the probe's own term
+``Im(P* ∇P)`` integrates to a constant); only the smoothing kernel ``|P|²`` changes. A
+bright-field mask (``mask_radius_invA``) keeps only the disc, which cuts shot noise from the
+dark field at the price of exactness.
+
+:func:`com_shot_noise` is the CoM's Poisson noise for counted data: with ``n_k`` counts at
+frequency ``k`` and ``N = Σ n_k``, ``var(c) = Σ n_k (k − c)² / N²`` per axis, the spread of the
+pattern over its counts.
 """
 
 from __future__ import annotations
@@ -13,7 +19,7 @@ from enum import StrEnum
 
 import numpy as np
 
-__all__ = ["PatternLayout", "com_maps"]
+__all__ = ["PatternLayout", "com_maps", "com_shot_noise"]
 
 _CHUNK_ELEMENTS = 2**24  # float64 working set per chunk: 128 MiB
 
@@ -90,3 +96,37 @@ def com_maps(
         com[start : start + step, 0] = chunk.sum(axis=2) @ ky / total
         com[start : start + step, 1] = chunk.sum(axis=1) @ kx / total
     return com.reshape(ny, nx, 2)
+
+
+def com_shot_noise(
+    patterns: np.ndarray,
+    scan_shape: tuple[int, int],
+    pixel_invA: float,
+    *,
+    layout: PatternLayout = PatternLayout.NUMPY,
+) -> float | None:
+    """RMS Poisson noise (1/Å, per CoM component) of :func:`com_maps`, or none if not counted.
+
+    Counted data are intensities that are all whole numbers (as the engine's ``auto`` noise
+    model decides); noise-free simulations (fractions of the probe) give none: their CoM has
+    no shot noise to estimate. Read in chunks, like :func:`com_maps` (call that first: it
+    checks the input).
+    """
+    data = np.asarray(patterns)
+    ny, nx = (int(v) for v in scan_shape)
+    data = data.reshape(ny * nx, *data.shape[-2:])
+    ky = _frequencies_invA(data.shape[1], pixel_invA, layout)
+    kx = _frequencies_invA(data.shape[2], pixel_invA, layout)
+    variance = 0.0
+    step = max(1, _CHUNK_ELEMENTS // (data.shape[1] * data.shape[2]))
+    for start in range(0, data.shape[0], step):
+        chunk = data[start : start + step].astype(np.float64)
+        if not np.all(np.mod(chunk, 1.0) == 0.0):
+            return None
+        total = chunk.sum(axis=(1, 2))
+        py, px = chunk.sum(axis=2), chunk.sum(axis=1)
+        cy, cx = py @ ky / total, px @ kx / total
+        spread_y = py @ ky**2 / total - cy**2
+        spread_x = px @ kx**2 / total - cx**2
+        variance += float(np.sum((spread_y + spread_x) / (2.0 * total)))
+    return float(np.sqrt(variance / data.shape[0]))

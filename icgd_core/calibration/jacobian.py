@@ -48,9 +48,12 @@ __all__ = [
     "InverseAffineFit",
     "com_jacobian",
     "fit_inverse_affine",
+    "jacobian_rows",
     "null_vector",
     "robust_null_vector",
+    "robust_null_vectors",
     "symmetry_rows",
+    "tukey_weights",
 ]
 
 
@@ -134,6 +137,21 @@ def null_vector(rows: np.ndarray) -> InverseAffineFit:
     return InverseAffineFit(vt[3].reshape(2, 2), s, a.shape[0])
 
 
+def tukey_weights(
+    rows: np.ndarray, inverse: np.ndarray, *, tuning: float = 4.685
+) -> np.ndarray | None:
+    """Tukey's biweight of each row's residual ``rows · vec(inverse)`` (scale from the MAD).
+
+    None when the residuals' median is zero (an exact fit: nothing to reweight).
+    """
+    residual = np.asarray(rows, dtype=np.float64) @ np.asarray(inverse).ravel()
+    scale = 1.4826 * float(np.median(np.abs(residual)))
+    if not scale > 0:
+        return None
+    z = residual / (tuning * scale)
+    return np.where(np.abs(z) < 1.0, (1.0 - z**2) ** 2, 0.0)
+
+
 def robust_null_vector(
     rows: np.ndarray, *, iterations: int = 10, tuning: float = 4.685
 ) -> InverseAffineFit:
@@ -144,12 +162,9 @@ def robust_null_vector(
     a = np.asarray(rows, dtype=np.float64)
     fit = null_vector(a)
     for _ in range(iterations):
-        residual = a @ fit.inverse.ravel()
-        scale = 1.4826 * float(np.median(np.abs(residual)))
-        if not scale > 0:
+        weight = tukey_weights(a, fit.inverse, tuning=tuning)
+        if weight is None:
             break
-        z = residual / (tuning * scale)
-        weight = np.where(np.abs(z) < 1.0, (1.0 - z**2) ** 2, 0.0)
         kept = weight > 0
         if np.count_nonzero(kept) < 3:
             break
@@ -160,6 +175,70 @@ def robust_null_vector(
     return fit
 
 
+def jacobian_rows(com: np.ndarray, *, smoothing_steps: float = 1.0) -> np.ndarray:
+    """The Hann-weighted rows of :func:`symmetry_rows`, ``(Ny, Nx, 4)``, one per scan point.
+
+    Kept on the scan grid so that resampling them by blocks (the bootstrap of
+    :mod:`.uncertainty`) sees which point each row came from.
+    """
+    c = np.asarray(com, dtype=np.float64)
+    jac, weight = com_jacobian(c, smoothing_steps=smoothing_steps)
+    return symmetry_rows(weight[..., None, None] * jac).reshape(*c.shape[:2], 4)
+
+
+def _weighted_median(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Per row of ``values`` (R, M): the median of the list with value ``m`` repeated
+    ``counts[r, m]`` times (``np.median`` of that list, both middles averaged when even)."""
+    order = np.argsort(values, axis=1)
+    v = np.take_along_axis(values, order, axis=1)
+    cum = np.cumsum(np.take_along_axis(counts, order, axis=1), axis=1)
+    total = cum[:, -1]
+    lo = np.argmax(cum > ((total - 1) // 2)[:, None], axis=1)
+    hi = np.argmax(cum > (total // 2)[:, None], axis=1)
+    rows = np.arange(values.shape[0])
+    return 0.5 * (v[rows, lo] + v[rows, hi])
+
+
+def robust_null_vectors(
+    rows: np.ndarray, counts: np.ndarray, *, iterations: int = 10, tuning: float = 4.685
+) -> np.ndarray:
+    """:func:`robust_null_vector` of ``R`` resamples at once, ``(R, 2, 2)``.
+
+    Resample ``r`` holds row ``m`` of ``rows`` (M, 4) ``counts[r, m]`` times (a bootstrap);
+    each is fitted as ``robust_null_vector(np.repeat(rows, counts[r], axis=0))`` would, with
+    the Gram matrix's eigenvectors in place of the SVD (the same null vector) and the same
+    stopping rules, but vectorised over the resamples: ~50× faster for a hundred of them.
+    """
+    a = np.asarray(rows, dtype=np.float64)
+    c = np.asarray(counts, dtype=np.float64)
+    outer = (a[:, :, None] * a[:, None, :]).reshape(-1, 16)
+    # einsum's own loops, not BLAS: these products are small, and a threaded BLAS spends
+    # more time waking its threads than computing them (3× slower on a busy 2-core machine).
+
+    def fit(weights: np.ndarray) -> np.ndarray:
+        gram = np.einsum("rm,mk->rk", weights, outer).reshape(-1, 4, 4)
+        return np.linalg.eigh(gram)[1][:, :, 0]
+
+    vec = fit(c)
+    active = np.ones(len(c), dtype=bool)
+    for _ in range(iterations):
+        if not active.any():
+            break
+        residual = np.abs(np.einsum("rk,mk->rm", vec[active], a))
+        scale = 1.4826 * _weighted_median(residual, c[active])
+        ok = scale > 0
+        z = residual / (tuning * np.where(ok, scale, 1.0))[:, None]
+        weight = np.where(np.abs(z) < 1.0, (1.0 - z**2) ** 2, 0.0)
+        ok &= np.sum(c[active] * (weight > 0), axis=1) >= 3
+        index = np.flatnonzero(active)[ok]
+        new = fit(c[index] * weight[ok] ** 2)
+        converged = np.abs(np.sum(new * vec[index], axis=1)) > 1.0 - 1e-14
+        vec[index] = new
+        active[np.flatnonzero(active)[~ok]] = False
+        active[index[converged]] = False
+    return vec.reshape(-1, 2, 2)
+
+
 def fit_inverse_affine(
     com: np.ndarray, *, smoothing_steps: float = 1.0, robust: bool = True
 ) -> InverseAffineFit:
@@ -167,6 +246,5 @@ def fit_inverse_affine(
 
     ``smoothing_steps``: Gaussian σ in scan steps (0 = none); ``robust``: Tukey reweighting.
     """
-    jac, weight = com_jacobian(com, smoothing_steps=smoothing_steps)
-    rows = symmetry_rows(weight[..., None, None] * jac)
+    rows = jacobian_rows(com, smoothing_steps=smoothing_steps).reshape(-1, 4)
     return robust_null_vector(rows) if robust else null_vector(rows)
