@@ -197,7 +197,8 @@ class CalibrationConfig(_Strict):
     """Stage 0: non-iterative geometric calibration of the scan affine."""
 
     enabled: bool = True
-    """Estimate the global scan affine from the centre of mass and start from it."""
+    """Estimate the global scan affine from the centre of mass and start from it when it is
+    sure (sign, uncertainty, signal); otherwise keep the nominal raster and record why."""
     method: CalibrationMethod = CalibrationMethod.JACOBIAN
     """``jacobian`` (SVD of the CoM Jacobian symmetry) or ``fourier`` (CoM Bragg peaks)."""
 
@@ -405,11 +406,19 @@ class Geometry(_Strict):
     probe_radius_A: float
 
 
-def check_geometry(config: ReconstructionConfig, detector_shape: tuple[int, int]) -> Geometry:
-    """Check that the config can work with a ``detector_shape`` detector (after crop/bin).
+def check_geometry(
+    config: ReconstructionConfig,
+    detector_shape: tuple[int, int],
+    scan_shape: tuple[int, int] | None = None,
+) -> Geometry:
+    """Check that the config can work with a ``detector_shape`` detector (after crop/bin) and,
+    given ``scan_shape`` (a reconstruction of that scan, not a simulation), with the scan.
 
     Raises :class:`ConfigError` naming the field and the fix when the bright-field disc does not
-    fit the detector, is too small to sample, or the probe does not fit its window.
+    fit the detector, is too small to sample, or the probe does not fit its window; with a
+    scan of more than one position, also when the scan step is not smaller than the probe's
+    diameter (no overlap between neighbouring positions: nothing ties their object patches
+    together, the reconstruction is undetermined and diverges).
     """
     ky, kx = detector_shape
     if ky != kx:
@@ -441,6 +450,8 @@ def check_geometry(config: ReconstructionConfig, detector_shape: tuple[int, int]
             f"experiment.defocus_A: the probe (diameter ≈ {2 * probe_radius:.1f} Å) does not fit "
             f"its {window_A:.1f} Å window; reduce the defocus or use a finer detector sampling"
         )
+    if scan_shape is not None and max(scan_shape) > 1:
+        _check_overlap(exp.scan_step_A, probe_radius, window_A)
     upsample = config.engine.upsample
     return Geometry(
         window_px=ky * upsample,
@@ -449,3 +460,18 @@ def check_geometry(config: ReconstructionConfig, detector_shape: tuple[int, int]
         aperture_radius_px=radius_px,
         probe_radius_A=probe_radius,
     )
+
+
+def _check_overlap(step_A: float, probe_radius_A: float, window_A: float) -> None:
+    """Neighbouring illuminated discs (diameter ``2 probe_radius_A``) ``step_A`` apart overlap
+    only when the step is smaller than the diameter."""
+    diameter = 2 * probe_radius_A
+    if step_A >= diameter:
+        raise ConfigError(
+            f"experiment.scan_step_A: a scan step of {step_A:g} Å is not smaller than the probe's "
+            f"diameter (≈ {diameter:.2f} Å; its window is {window_A:.1f} Å), so neighbouring "
+            "positions illuminate disjoint areas, and ptychography needs overlapping "
+            f"illumination; check the step and its unit (Å): it must be below {diameter:.2f} Å "
+            f"(about {diameter / 2:.2f} Å or less for a well-determined reconstruction), or "
+            "the defocus (experiment.defocus_A) that sets the probe's size"
+        )

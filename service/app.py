@@ -14,6 +14,8 @@ from fastapi import FastAPI
 from service import datasets, jobs, meta, problems, results, uploads
 from service.deps import off_loop
 from service.layout import Layout
+from service.limits import MAX_JSON_BODY_BYTES
+from service.middleware import BodyLimitMiddleware, RequestIdMiddleware
 from service.settings import Settings, is_loopback
 from service.state import ServiceState
 from service.ui import router as ui_router
@@ -22,6 +24,7 @@ from worker.store import DatasetStatus, open_store
 __all__ = ["OpenModeRefused", "check_open_mode", "create_app", "openapi_json"]
 
 _log = logging.getLogger("icgd.service")
+_RECOVERY_PAGE = 500
 
 
 class OpenModeRefused(RuntimeError):
@@ -38,7 +41,32 @@ def check_open_mode(settings: Settings, token_count: int) -> None:
         )
 
 
-async def _sweep_uploads(state: ServiceState) -> None:
+async def _dataset_ids(state: ServiceState, status: DatasetStatus) -> list[str]:
+    """The ids of every dataset in ``status`` (all pages, listed before anything changes)."""
+    ids: list[str] = []
+    while True:
+        page = await off_loop(
+            state.store.list_datasets, status=status, limit=_RECOVERY_PAGE, offset=len(ids)
+        )
+        ids.extend(d.id for d in page)
+        if len(page) < _RECOVERY_PAGE:
+            return ids
+
+
+async def _recover_uploads(state: ServiceState, dataset_ids: list[str]) -> None:
+    """Finish the datasets whose last bytes were stored but whose uploads a stop of the server
+    left uncompleted (they would stay ``uploading``: their offsets tell clients to send
+    nothing more)."""
+    for dataset_id in dataset_ids:
+        try:
+            await state.complete_received(dataset_id)
+        except Exception:
+            _log.exception("could not complete the received uploads of dataset %s", dataset_id)
+
+
+async def _maintain(state: ServiceState, uploading: list[str]) -> None:
+    """At start-up, recover fully received uploads; then delete expired uploads, forever."""
+    await _recover_uploads(state, uploading)
     while True:
         try:
             removed = await uploads.expire_uploads(state)
@@ -59,10 +87,11 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     try:
         check_open_mode(settings, await off_loop(store.count_tokens))
         app.state.service = state
-        interrupted = await off_loop(store.list_datasets, status=DatasetStatus.PROBING, limit=1000)
-        for dataset in interrupted:  # verification cut short by a restart: do it again
-            state.spawn(state.verify(dataset.id))
-        state.spawn(_sweep_uploads(state))
+        interrupted = await _dataset_ids(state, DatasetStatus.PROBING)
+        uploading = await _dataset_ids(state, DatasetStatus.UPLOADING)
+        for dataset_id in interrupted:  # verification cut short by a restart: do it again
+            state.spawn(state.verify(dataset_id))
+        state.spawn(_maintain(state, uploading))
         yield
     finally:
         for task in list(state.tasks):
@@ -83,10 +112,29 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings or Settings()
     problems.install(app)
+    app.add_middleware(
+        BodyLimitMiddleware, max_bytes=MAX_JSON_BODY_BYTES, exempt=(uploads.router.prefix,)
+    )
+    app.add_middleware(RequestIdMiddleware)  # the outermost: every response carries the id
     for module in (meta, datasets, uploads, jobs, results):
         app.include_router(module.router)
     app.include_router(ui_router)
+    _install_log_filter()
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            app.openapi_schema = problems.document_problems(FastAPI.openapi(app))
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return app
+
+
+def _install_log_filter() -> None:
+    """Records of the service logger carry the id of the request they were written for."""
+    logger = logging.getLogger("icgd.service")
+    if not any(isinstance(f, problems.RequestIdLogFilter) for f in logger.filters):
+        logger.addFilter(problems.RequestIdLogFilter())
 
 
 def openapi_json() -> str:

@@ -5,8 +5,11 @@ file, the scan shape of a frame stack, ...) used by the format probe and, unless
 config names its own ``data`` section, by the jobs on this dataset.
 """
 
+import logging
+import os
 import secrets
 import shutil
+import stat as stat_mode
 from datetime import datetime
 from pathlib import Path
 from typing import Annotated, Any, Self
@@ -17,6 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from icgd_core.config import DataConfig
 from service.deps import CurrentUser, off_loop
 from service.layout import check_file_name
+from service.limits import MAX_METADATA_BYTES, MAX_PAGE_LIMIT, MAX_PAGE_OFFSET, json_size
 from service.problems import PROBLEM_RESPONSES, FieldError, Problem, validation_problem
 from service.state import ServiceState, StateDep
 from service.uploads import create_file_upload, upload_url
@@ -36,6 +40,8 @@ __all__ = [
 router = APIRouter(prefix="/v1/datasets", tags=["datasets"], responses=PROBLEM_RESPONSES)
 
 _MAX_FILES = 64
+_log = logging.getLogger("icgd.service")
+_QUOTA_PAGE = 500
 
 
 class FileDeclaration(BaseModel):
@@ -86,6 +92,17 @@ class DatasetCreate(BaseModel):
     """Free-form metadata; ``metadata.data`` (a DataConfig) tells the probe how to read it."""
     source: SourceSpec | None = None
     """Register a server-side file instead of uploading (no copy is made)."""
+
+    @field_validator("metadata")
+    @classmethod
+    def _bounded_metadata(cls, metadata: dict[str, Any]) -> dict[str, Any]:
+        size = json_size(metadata)
+        if size > MAX_METADATA_BYTES:
+            raise ValueError(
+                f"metadata takes {size} bytes as JSON; at most {MAX_METADATA_BYTES} are "
+                "accepted: keep large data in the files"
+            )
+        return metadata
 
     @model_validator(mode="after")
     def _files_or_source(self) -> Self:
@@ -159,19 +176,37 @@ def dataset_document(request: Request, dataset: Dataset, uploads: list[Upload]) 
                 complete=done,
             )
         )
+    names = {str(e["path"]): e["name"] for e in dataset.files if e.get("path")}
+    names.update({u.path: u.file_name for u in uploads if u.path})
+    info = None if dataset.info is None else _scrubbed(dataset.info, names)
+    if info is not None and "path" in info and dataset.files:
+        info["path"] = dataset.files[0]["name"]
     return DatasetDocument(
         id=dataset.id,
         name=dataset.name,
         owner=dataset.owner,
         status=dataset.status,
-        reason=dataset.reason,
-        info=dataset.info,
+        reason=None if dataset.reason is None else _scrubbed(dataset.reason, names),
+        info=info,
         files=files,
         metadata=dataset.metadata,
         created=dataset.created,
         updated=dataset.updated,
         links={"self": str(request.url_for("get_dataset", dataset_id=dataset.id))},
     )
+
+
+def _scrubbed(value: Any, names: dict[str, str]) -> Any:
+    """``value`` with every server path in ``names`` replaced by the user's file name."""
+    if isinstance(value, str):
+        for path in sorted(names, key=len, reverse=True):
+            value = value.replace(path, names[path])
+        return value
+    if isinstance(value, dict):
+        return {k: _scrubbed(v, names) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_scrubbed(v, names) for v in value]
+    return value
 
 
 def _check_data_hints(metadata: dict[str, Any]) -> None:
@@ -209,11 +244,20 @@ def _resolve_source(state: ServiceState, raw: str) -> tuple[Path, int]:
             prefix=("body",),
         )
     resolved = path.resolve()
-    if not any(resolved == root or root in resolved.parents for root in roots):
+    if not _inside(resolved, roots):
         raise Problem(
             403,
             f"source.path: {raw!r} is not inside an allowed source root "
             f"({', '.join(str(r) for r in roots)}); move the file there or upload it",
+            slug="forbidden-source",
+        )
+    storage = state.layout.root.resolve()
+    if resolved == storage or storage in resolved.parents or resolved in storage.parents:
+        # Other users' uploads, results and the job store live there, whatever the roots say.
+        raise Problem(
+            403,
+            f"source.path: {raw!r} is inside (or holds) this server's own storage, which is "
+            "never registered; upload the file instead",
             slug="forbidden-source",
         )
     if not resolved.exists():
@@ -227,11 +271,116 @@ def _resolve_source(state: ServiceState, raw: str) -> tuple[Path, int]:
             ],
             prefix=("body",),
         )
-    if resolved.is_dir():
-        size = sum(p.stat().st_size for p in resolved.rglob("*") if p.is_file())
-    else:
-        size = resolved.stat().st_size
+    try:
+        if resolved.is_dir():
+            size = _folder_size(resolved, raw, roots, state.settings.max_source_entries)
+        else:
+            size = resolved.stat().st_size
+    except OSError as exc:
+        _log.warning("cannot read the source %s: %s", resolved, exc)
+        raise validation_problem(
+            [
+                FieldError(
+                    loc=["source", "path"],
+                    msg=f"{raw!r} cannot be read by the server (permissions or I/O error)",
+                    type="value_error",
+                )
+            ],
+            prefix=("body",),
+        ) from None
     return resolved, size
+
+
+def _inside(path: Path, roots: list[Path]) -> bool:
+    return any(path == root or root in path.parents for root in roots)
+
+
+def _folder_size(folder: Path, raw: str, roots: list[Path], max_entries: int) -> int:
+    """Bytes of the files under ``folder`` (a zarr store), walked without following symlinks
+    and at most ``max_entries`` entries; a symlink leading outside the roots is refused."""
+    size = entries = 0
+    pending = [folder]
+    while pending:
+        current = pending.pop()
+        with os.scandir(current) as it:
+            for entry in it:
+                entries += 1
+                if entries > max_entries:
+                    raise Problem(
+                        413,
+                        f"source.path: {raw!r} holds more than {max_entries} files and folders, "
+                        "the most this server registers (setting ICGD_MAX_SOURCE_ENTRIES); "
+                        "store the data in fewer, larger chunks",
+                        slug="source-too-large",
+                    )
+                info = entry.stat(follow_symlinks=False)
+                if stat_mode.S_ISLNK(info.st_mode):
+                    try:
+                        target = Path(entry.path).resolve(strict=True)
+                    except (OSError, RuntimeError):  # dangling or a loop
+                        target = None
+                    if target is None or not _inside(target, roots):
+                        shown = Path(raw) / Path(entry.path).relative_to(folder)
+                        raise Problem(
+                            403,
+                            f"source.path: {str(shown)!r} is a symbolic link leading outside "
+                            "the allowed source roots (or nowhere); replace it with the data "
+                            "itself",
+                            slug="forbidden-source",
+                        )
+                    if target.is_file():
+                        size += target.stat().st_size
+                elif stat_mode.S_ISDIR(info.st_mode):
+                    pending.append(Path(entry.path))
+                elif stat_mode.S_ISREG(info.st_mode):
+                    size += info.st_size
+    return size
+
+
+async def _declared_bytes(state: ServiceState, owner: str | None) -> int:
+    """The sizes all datasets (of ``owner``, when given) declare, in bytes."""
+    total = offset = 0
+    while True:
+        page = await off_loop(
+            state.store.list_datasets, owner=owner, limit=_QUOTA_PAGE, offset=offset
+        )
+        total += sum(int(f.get("size") or 0) for d in page for f in d.files)
+        offset += len(page)
+        if len(page) < _QUOTA_PAGE:
+            return total
+
+
+async def _check_quotas(state: ServiceState, user: str, sizes: list[tuple[str, str, int]]) -> None:
+    """Refuse a new dataset whose files ``(field, name, size)`` break a size limit of the
+    server: per file (413), per user (413) or for the whole server (507). Nothing is read."""
+    settings = state.settings
+    for field, name, size in sizes:
+        if size > settings.max_upload_bytes:
+            raise Problem(
+                413,
+                f"{field}: {name!r} has {size} bytes; this server accepts at most "
+                f"{settings.max_upload_bytes} bytes per file (setting ICGD_MAX_UPLOAD_BYTES)",
+                slug="too-large",
+            )
+    need = sum(size for _, _, size in sizes)
+    used = await _declared_bytes(state, user)
+    if used + need > settings.max_user_bytes:
+        raise Problem(
+            413,
+            f"your datasets hold {used} bytes and this one needs {need}, more than the "
+            f"{settings.max_user_bytes} bytes each user may store (setting "
+            "ICGD_MAX_USER_BYTES); delete datasets you no longer need",
+            slug="user-quota-exceeded",
+        )
+    used = await _declared_bytes(state, None)
+    if used + need > settings.max_storage_bytes:
+        raise Problem(
+            507,
+            f"the server's datasets hold {used} bytes and this one needs {need}, more than the "
+            f"{settings.max_storage_bytes} bytes it may store (setting ICGD_MAX_STORAGE_BYTES); "
+            "try again once space is freed",
+            slug="insufficient-storage",
+        )
 
 
 @router.post(
@@ -241,8 +390,8 @@ def _resolve_source(state: ServiceState, raw: str) -> tuple[Path, int]:
     summary="Create a dataset (one tus upload URL per file) or register a server-side file",
     responses={
         403: {"description": "source outside the allowed roots"},
-        413: {"description": "a file is larger than the server accepts"},
-        507: {"description": "not enough free disk space"},
+        413: {"description": "a file, the user's datasets or the request are too large"},
+        507: {"description": "not enough free disk space, or the server's quota is full"},
     },
 )
 async def create_dataset(
@@ -254,34 +403,34 @@ async def create_dataset(
     if body.source is not None:
         path, size = await off_loop(_resolve_source, state, body.source.path)
         files = [{"name": path.name, "size": size, "sha256": None, "path": str(path)}]
-        dataset = await off_loop(state.store.create_dataset, user, body.name, files, body.metadata)
+        async with state.quota_lock:
+            await _check_quotas(state, user, [("source.path", path.name, size)])
+            dataset = await off_loop(
+                state.store.create_dataset, user, body.name, files, body.metadata
+            )
         dataset = await off_loop(state.store.update_dataset, dataset.id, DatasetStatus.PROBING)
         state.spawn(state.verify(dataset.id))
         uploads: list[Upload] = []
     else:
-        limit = state.settings.max_upload_bytes
-        for i, f in enumerate(body.files):
-            if f.size > limit:
+        async with state.quota_lock:
+            sizes = [(f"files.{i}.size", f.name, f.size) for i, f in enumerate(body.files)]
+            await _check_quotas(state, user, sizes)
+            need = sum(f.size for f in body.files)
+            free = (await off_loop(shutil.disk_usage, state.layout.root)).free
+            if need > free:
                 raise Problem(
-                    413,
-                    f"files.{i}.size: {f.name!r} has {f.size} bytes; this server accepts at most "
-                    f"{limit} bytes per file",
-                    slug="too-large",
+                    507,
+                    f"the server has {free} bytes free, the files need {need}; try again later",
+                    slug="insufficient-storage",
                 )
-        need = sum(f.size for f in body.files)
-        free = (await off_loop(shutil.disk_usage, state.layout.root)).free
-        if need > free:
-            raise Problem(
-                507,
-                f"the server has {free} bytes free, the files need {need}; try again later",
-                slug="insufficient-storage",
+            folder = state.layout.datasets / secrets.token_hex(16)
+            files = [
+                {"name": f.name, "size": f.size, "sha256": f.sha256, "path": str(folder / f.name)}
+                for f in body.files
+            ]
+            dataset = await off_loop(
+                state.store.create_dataset, user, body.name, files, body.metadata
             )
-        folder = state.layout.datasets / secrets.token_hex(16)
-        files = [
-            {"name": f.name, "size": f.size, "sha256": f.sha256, "path": str(folder / f.name)}
-            for f in body.files
-        ]
-        dataset = await off_loop(state.store.create_dataset, user, body.name, files, body.metadata)
         uploads = [await create_file_upload(state, dataset, entry) for entry in files]
         await state.maybe_finalize(dataset.id)
         dataset = await off_loop(state.store.get_dataset, dataset.id) or dataset
@@ -295,8 +444,8 @@ async def list_datasets(
     state: StateDep,
     user: CurrentUser,
     status: DatasetStatus | None = None,
-    limit: Annotated[int, Query(ge=1, le=200)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    limit: Annotated[int, Query(ge=1, le=MAX_PAGE_LIMIT)] = 50,
+    offset: Annotated[int, Query(ge=0, le=MAX_PAGE_OFFSET)] = 0,
 ) -> DatasetList:
     """Newest first; ``Link: rel="next"`` while there may be more."""
     rows = await off_loop(
@@ -325,6 +474,12 @@ async def get_dataset(
     """Poll this after the last PATCH: ``probing`` → ``ready`` or ``invalid`` (see ``reason``)."""
     dataset = await _owned(state, dataset_id, user)
     uploads = await off_loop(state.store.list_uploads, dataset.id)
+    if dataset.status is DatasetStatus.UPLOADING and any(
+        u.completed is None and u.offset == u.length for u in uploads
+    ):  # every byte is here but the server stopped before completing: complete it now
+        await state.complete_received(dataset.id)
+        dataset = await _owned(state, dataset_id, user)
+        uploads = await off_loop(state.store.list_uploads, dataset.id)
     return dataset_document(request, dataset, uploads)
 
 

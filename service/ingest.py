@@ -1,11 +1,10 @@
 """From received bytes to a usable dataset: whole-file sha256, move into place, format probe.
 
-Everything here is blocking (disk, hashing, the probe) and runs in a worker thread; the
-service never reads more of a dataset than the probe needs and never reconstructs.
+Everything here is blocking (disk, hashing, waiting for the probe) and runs in a worker
+thread; the probe itself, which reads user data, runs in a bounded child process
+(:mod:`service.probe_runner`), so the API process never does unbounded work on an upload.
 """
 
-import dataclasses
-import enum
 import hashlib
 import logging
 import os
@@ -13,9 +12,17 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from service.probe_runner import ProbeLimits, probe_limits, run_probe
+from service.settings import Settings
 from worker.store import Dataset, DatasetStatus, JobStore
 
-__all__ = ["data_config_of", "finalize_dataset", "probe_dataset", "sha256_file"]
+__all__ = [
+    "data_config_of",
+    "finalize_dataset",
+    "probe_dataset",
+    "probe_limits_for",
+    "sha256_file",
+]
 
 _HASH_BLOCK = 8 * 2**20
 _log = logging.getLogger("icgd.service")
@@ -44,43 +51,38 @@ def data_config_of(metadata: Mapping[str, Any]):
     return DataConfig.model_validate(metadata.get("data") or {})
 
 
-def _jsonable(value: Any) -> Any:
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: _jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if hasattr(value, "model_dump"):
-        return value.model_dump(mode="json")
-    if isinstance(value, enum.Enum):
-        return value.value
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, Path):
-        return str(value)
-    if hasattr(value, "item") and callable(value.item):  # numpy scalar
-        return value.item()
-    if value is None or isinstance(value, str | int | float | bool):
-        return value
-    return str(value)
+def probe_limits_for(dataset: Dataset, settings: Settings | None = None) -> ProbeLimits:
+    """The probe child's limits for ``dataset``: from ``settings`` when given,
+    else the defaults; the CPU time scales with the stored size of its first file."""
+    size = int(dataset.files[0].get("size") or 0) if dataset.files else 0
+    if settings is None:
+        return probe_limits(size)
+    return probe_limits(
+        size,
+        cpu_s=settings.probe_cpu_s,
+        memory_bytes=settings.probe_memory_bytes,
+        wall_s=settings.probe_wall_s,
+    )
 
 
-def probe_dataset(dataset: Dataset) -> tuple[dict[str, Any] | None, str | None]:
-    """Probe the dataset's first file and scan its values: ``(info, None)`` or
-    ``(None, reason)``."""
-    from icgd_core.io import DatasetError, check_values, probe_file
-
+def probe_dataset(
+    dataset: Dataset, limits: ProbeLimits | None = None
+) -> tuple[dict[str, Any] | None, str | None]:
+    """Probe the dataset's first file and scan its values in a bounded child process
+    (:mod:`service.probe_runner`): ``(info, None)`` or ``(None, reason)``. Blocks."""
     if not dataset.files:
         return None, "the dataset has no files"
-    path = dataset.files[0]["path"]
+    entry = dataset.files[0]
     try:
         data = data_config_of(dataset.metadata)
-        info = probe_file(path, data)
-        check_values(path, data)
-    except DatasetError as exc:  # name the file as the user knows it, not the server path
-        return None, str(exc).replace(str(path), dataset.files[0]["name"])
-    except (OSError, ValueError) as exc:
-        return None, f"{dataset.files[0]['name']}: cannot be read ({type(exc).__name__}: {exc})"
-    out = _jsonable(info)
+    except ValueError as exc:
+        return None, f"metadata.data: {exc}"
+    if limits is None:
+        limits = probe_limits_for(dataset)
+    outcome = run_probe(entry["path"], entry["name"], data, values=True, limits=limits)
+    if outcome.info is None:
+        return None, outcome.reason
+    out = dict(outcome.info)
     out["data"] = data.model_dump(mode="json")
     return out, None
 
@@ -95,12 +97,19 @@ def _move_into_place(part: Path, dest: Path) -> None:
         os.close(fd)
 
 
-def finalize_dataset(store: JobStore, dataset_id: str, digests: Mapping[str, str]) -> Dataset:
+def finalize_dataset(
+    store: JobStore,
+    dataset_id: str,
+    digests: Mapping[str, str],
+    settings: Settings | None = None,
+) -> Dataset:
     """Verify every uploaded file of a ``probing`` dataset, move it into the dataset folder and
-    probe the format; returns the dataset as ``ready`` or ``invalid`` with the reason.
+    probe the format (in a bounded child process); returns the dataset as ``ready`` or
+    ``invalid`` with the reason.
 
     ``digests`` maps upload ids to sha256 digests already computed while the bytes streamed
-    in; other files are hashed here. Safe to repeat after a restart (moved files are kept).
+    in; other files are hashed here. ``settings`` (the service's ``Settings``) sets the probe's
+    limits (none: the defaults). Safe to repeat after a restart (moved files are kept).
     """
     dataset = store.get_dataset(dataset_id)
     if dataset is None:
@@ -126,7 +135,7 @@ def finalize_dataset(store: JobStore, dataset_id: str, digests: Mapping[str, str
         elif not dest.exists():
             reason = f"file {entry['name']!r}: the received bytes are gone from the server"
             return store.update_dataset(dataset_id, DatasetStatus.INVALID, reason=reason)
-    info, reason = probe_dataset(dataset)
+    info, reason = probe_dataset(dataset, probe_limits_for(dataset, settings))
     if reason is not None:
         _log.info("dataset %s is invalid: %s", dataset_id, reason)
         return store.update_dataset(dataset_id, DatasetStatus.INVALID, reason=reason)

@@ -13,12 +13,16 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import StreamingResponse
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from icgd_core.config import ConfigError, DataConfig, ReconstructionConfig, check_geometry
+from icgd_core.memory import check_job_memory, default_memory_limit_bytes
 from service.deps import CurrentUser, off_loop
 from service.ingest import data_config_of
+from service.limits import MAX_LABELS_BYTES, MAX_PAGE_LIMIT, MAX_PAGE_OFFSET, json_size
+from service.probe_runner import probe_limits, run_probe
 from service.problems import PROBLEM_RESPONSES, FieldError, Problem, validation_problem
+from service.settings import Settings
 from service.state import ServiceState, StateDep
 from worker.store import Dataset, DatasetStatus, ErrorKind, Job, JobStatus
 
@@ -50,7 +54,18 @@ class JobCreate(BaseModel):
     labels: dict[Annotated[str, Field(max_length=64)], _Label] = Field(
         default_factory=dict, max_length=32
     )
-    """Free-form labels for your own bookkeeping."""
+    """Free-form labels for your own bookkeeping (at most 16 KiB as compact JSON)."""
+
+    @field_validator("labels")
+    @classmethod
+    def _bounded_labels(cls, labels: dict[str, _Label]) -> dict[str, _Label]:
+        size = json_size(labels)
+        if size > MAX_LABELS_BYTES:
+            raise ValueError(
+                f"labels take {size} bytes as JSON; at most {MAX_LABELS_BYTES} are accepted: "
+                "keep labels short (large data belongs in the dataset's files)"
+            )
+        return labels
 
 
 class StageDocument(BaseModel):
@@ -180,33 +195,57 @@ def _config_problem(exc: ConfigError) -> Problem:
     return validation_problem([FieldError(loc=loc, msg=message, type="config_error")])
 
 
-def _pattern_shape(dataset: Dataset, data: DataConfig) -> tuple[int, int]:
-    """The pattern shape (after crop and binning) of ``dataset`` read as ``data`` says,
-    probing the file again when ``data`` differs from what the dataset was probed with; a
-    problem naming ``config.data`` when the file cannot be read that way."""
-    from icgd_core.io import DatasetError, probe_file
+_REPROBE_CPU_S = 30.0
+"""CPU seconds of a re-probe (no value scan) when a job reads its dataset another way."""
 
+
+def _data_problem(message: str, *field: str, kind: str = "dataset_error") -> Problem:
+    loc: list[str | int] = ["body", "config", "data", *field]
+    return validation_problem([FieldError(loc=loc, msg=message, type=kind)])
+
+
+def _dataset_info(dataset: Dataset, data: DataConfig, settings: Settings) -> dict[str, Any]:
+    """The probe of ``dataset`` read as ``data`` says: its stored info, or a new probe (in the
+    bounded child, no value scan) when ``data`` differs from what it was probed with; a
+    problem naming ``config.data`` when the file cannot be read that way. Blocks."""
     info = dataset.info or {}
-    if info.get("data") != data.model_dump(mode="json"):
-        try:
-            info = probe_file(dataset.files[0]["path"], data).as_dict()
-        except DatasetError as exc:
-            message = str(exc).replace(dataset.files[0]["path"], dataset.files[0]["name"])
-            raise validation_problem(
-                [FieldError(loc=["body", "config", "data"], msg=message, type="dataset_error")]
-            ) from None
+    if info.get("data") == data.model_dump(mode="json"):
+        return info
+    entry = dataset.files[0]
+    limits = probe_limits(
+        int(entry.get("size") or 0),
+        cpu_s=min(settings.probe_cpu_s or _REPROBE_CPU_S, _REPROBE_CPU_S),
+        memory_bytes=settings.probe_memory_bytes,
+        wall_s=settings.probe_wall_s,
+    )
+    outcome = run_probe(entry["path"], entry["name"], data, values=False, limits=limits)
+    if outcome.info is None:
+        raise _data_problem(outcome.reason or f"{entry['name']} cannot be read as config.data says")
+    return outcome.info
+
+
+def _check_job(
+    config: ReconstructionConfig, info: dict[str, Any], dataset: Dataset, settings: Settings
+) -> None:
+    """Geometry and memory of ``config`` on the probed dataset; a 422 naming the field."""
     if info.get("scan_shape") is None:
-        raise validation_problem(
-            [
-                FieldError(
-                    loc=["body", "config", "data", "scan_shape"],
-                    msg=f"{dataset.files[0]['name']} is a stack of {info.get('n_frames')} frames "
-                    "without a scan shape: set data.scan_shape to (Ny, Nx) of the acquisition",
-                    type="missing",
-                )
-            ]
+        raise _data_problem(
+            f"{dataset.files[0]['name']} is a stack of {info.get('n_frames')} frames without a "
+            "scan shape: set data.scan_shape to (Ny, Nx) of the acquisition",
+            "scan_shape",
+            kind="missing",
         )
-    return tuple(info["pattern_shape"])
+    scan_shape = tuple(info["scan_shape"])
+    pattern_shape = tuple(info["pattern_shape"])
+    limit = settings.max_job_memory_bytes or default_memory_limit_bytes()
+    try:
+        check_geometry(config, pattern_shape, scan_shape)
+        if limit is not None:
+            check_job_memory(
+                config, scan_shape, pattern_shape, limit, load_bytes=info.get("load_bytes")
+            )
+    except ConfigError as exc:
+        raise _config_problem(exc) from None
 
 
 @router.post(
@@ -239,11 +278,9 @@ async def create_job(
     config = body.config
     if "data" not in config.model_fields_set and "data" in dataset.metadata:
         config = config.model_copy(update={"data": data_config_of(dataset.metadata)})
-    shape = await off_loop(_pattern_shape, dataset, config.data)
-    try:
-        check_geometry(config, shape)
-    except ConfigError as exc:
-        raise _config_problem(exc) from None
+    async with state.probe_slots:
+        info = await off_loop(_dataset_info, dataset, config.data, state.settings)
+    await off_loop(_check_job, config, info, dataset, state.settings)
     job = await off_loop(
         state.store.create_job, user, dataset.id, config.model_dump(mode="json"), body.labels
     )
@@ -257,8 +294,8 @@ async def list_jobs(
     state: StateDep,
     user: CurrentUser,
     status: JobStatus | None = None,
-    limit: Annotated[int, Query(ge=1, le=200)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    limit: Annotated[int, Query(ge=1, le=MAX_PAGE_LIMIT)] = 50,
+    offset: Annotated[int, Query(ge=0, le=MAX_PAGE_OFFSET)] = 0,
 ) -> Response:
     """Newest first, ``limit`` per page; ``links.next`` and ``Link: rel="next"`` point at the
     next page while there is one."""

@@ -1,6 +1,7 @@
 """Health, readiness and what this server offers (limits, tus, the config schema)."""
 
 import functools
+import logging
 import os
 import secrets
 from importlib.metadata import PackageNotFoundError, version
@@ -11,6 +12,7 @@ from pydantic import BaseModel
 
 from icgd_core.config import ReconstructionConfig
 from service.deps import off_loop
+from service.limits import MAX_JSON_BODY_BYTES, MAX_METADATA_BYTES, MAX_PAGE_LIMIT
 from service.problems import Problem
 from service.state import ServiceState, StateDep
 from service.uploads import CHECKSUM_ALGORITHMS, TUS_EXTENSIONS, TUS_VERSION
@@ -18,6 +20,7 @@ from service.uploads import CHECKSUM_ALGORITHMS, TUS_EXTENSIONS, TUS_VERSION
 __all__ = ["ServiceInfo", "router", "software_version"]
 
 router = APIRouter(tags=["service"])
+_log = logging.getLogger("icgd.service")
 
 
 def software_version() -> str:
@@ -57,20 +60,24 @@ def _check_storage(state: ServiceState) -> None:
         probe.unlink(missing_ok=True)
 
 
-@router.get("/readyz", summary="Readiness", responses={503: {"description": "not ready"}})
+@router.get(
+    "/readyz",
+    summary="Readiness",
+    responses={503: {"description": "not ready (the reason is in the server log)"}},
+)
 async def readyz(state: StateDep) -> dict[str, str]:
     """200 when the job store answers and the storage directory is writable, else 503."""
     try:
         await off_loop(state.store.ping)
     except Exception as exc:
-        raise Problem(503, f"the job store does not answer: {exc}", slug="not-ready") from exc
+        _log.warning("not ready: the job store does not answer: %s", exc)
+        raise Problem(503, "the job store does not answer", slug="not-ready") from exc
     try:
         await off_loop(_check_storage, state)
     except OSError as exc:
+        _log.warning("not ready: the storage directory %s: %s", state.layout.root, exc)
         raise Problem(
-            503,
-            f"the storage directory {state.layout.root} is not writable: {exc}",
-            slug="not-ready",
+            503, "the storage directory is not writable (see the server log)", slug="not-ready"
         ) from exc
     return {"status": "ready"}
 
@@ -93,8 +100,12 @@ async def service_info(request: Request, state: StateDep) -> ServiceInfo:
         },
         limits={
             "max_upload_bytes": settings.max_upload_bytes,
+            "max_user_bytes": settings.max_user_bytes,
+            "max_storage_bytes": settings.max_storage_bytes,
+            "max_metadata_bytes": MAX_METADATA_BYTES,
+            "max_json_body_bytes": MAX_JSON_BODY_BYTES,
             "upload_expiry_s": settings.upload_expiry_s,
-            "max_page": 200,
+            "max_page": MAX_PAGE_LIMIT,
         },
         links={
             "config_schema": str(request.url_for("config_schema")),

@@ -3,11 +3,18 @@
 Handlers raise :class:`Problem` (or let the store's errors propagate); :func:`install` maps
 those, FastAPI's request validation errors and Starlette's HTTP errors to
 ``application/problem+json`` with ``type, title, status, detail`` (and ``errors`` for 422:
-each with ``loc``, ``msg`` and ``type``).
+each with ``loc``, ``msg`` and ``type``) and the ``request_id`` of the request, which is also
+its ``X-Request-ID`` response header and the ``request_id`` of its log records
+(:class:`RequestIdLogFilter`). Nothing about the server's inside reaches a client: an
+unexpected error answers a generic 500 naming only the request id, the details go to the log.
+
+:func:`document_problems` makes the OpenAPI document say so: every error response is
+``application/problem+json`` with the :class:`ProblemDocument` schema.
 """
 
 import logging
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, MutableMapping, Sequence
+from contextvars import ContextVar, Token
 from http import HTTPStatus
 from typing import Any
 
@@ -20,16 +27,26 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from worker.store import IllegalTransition, NotFound, StoreUnavailable
 
 __all__ = [
+    "PROBLEM_MEDIA_TYPE",
     "PROBLEM_RESPONSES",
+    "REQUEST_ID_HEADER",
     "FieldError",
     "Problem",
     "ProblemDocument",
+    "RequestIdLogFilter",
+    "bind_request_id",
+    "current_request_id",
+    "document_problems",
     "install",
     "problem_response",
+    "release_request_id",
     "validation_problem",
 ]
 
-_MEDIA_TYPE = "application/problem+json"
+PROBLEM_MEDIA_TYPE = "application/problem+json"
+REQUEST_ID_HEADER = "X-Request-ID"
+_SCOPE_KEY = "icgd.request_id"
+_REQUEST_ID: ContextVar[str | None] = ContextVar("icgd_request_id", default=None)
 _TITLES = {460: "Checksum Mismatch"}  # tus's checksum extension
 _log = logging.getLogger("icgd.service")
 
@@ -58,6 +75,39 @@ class ProblemDocument(BaseModel):
     """What went wrong in this request and how to fix it."""
     errors: list[FieldError] | None = Field(None)
     """The invalid fields (422 only)."""
+    request_id: str | None = Field(None)
+    """The request's id (also its ``X-Request-ID`` header); quote it when reporting a problem."""
+
+
+def bind_request_id(scope: MutableMapping[str, Any], request_id: str) -> Token:
+    """Make ``request_id`` the id of the request of ``scope`` (and of this context's log
+    records); give the token to :func:`release_request_id` when the request is done."""
+    scope[_SCOPE_KEY] = request_id
+    return _REQUEST_ID.set(request_id)
+
+
+def release_request_id(token: Token) -> None:
+    """Undo :func:`bind_request_id` in this context."""
+    _REQUEST_ID.reset(token)
+
+
+def current_request_id() -> str | None:
+    """The id of the request being served in this context, if any."""
+    return _REQUEST_ID.get()
+
+
+def _request_id_of(request: Request) -> str | None:
+    return request.scope.get(_SCOPE_KEY) or _REQUEST_ID.get()
+
+
+class RequestIdLogFilter(logging.Filter):
+    """Adds ``request_id`` (``-`` outside a request) to every record it sees, so that a log
+    format can show ``%(request_id)s``."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if not hasattr(record, "request_id"):
+            record.request_id = _REQUEST_ID.get() or "-"
+        return True
 
 
 class Problem(Exception):
@@ -96,21 +146,27 @@ def problem_response(
     slug: str | None = None,
     errors: Sequence[FieldError] | None = None,
     headers: Mapping[str, str] | None = None,
+    request_id: str | None = None,
 ) -> JSONResponse:
-    """The problem document response itself."""
+    """The problem document response itself; ``request_id`` defaults to the current one."""
     phrase = _TITLES.get(status) or _phrase(status)
+    request_id = request_id or _REQUEST_ID.get()
     doc = ProblemDocument(
         type=f"urn:icgd:problem:{slug}" if slug else "about:blank",
         title=phrase,
         status=status,
         detail=detail,
         errors=list(errors) if errors is not None else None,
+        request_id=request_id,
     )
+    out_headers = dict(headers or {})
+    if request_id:
+        out_headers[REQUEST_ID_HEADER] = request_id
     return JSONResponse(
         doc.model_dump(mode="json", exclude_none=True),
         status_code=status,
-        media_type=_MEDIA_TYPE,
-        headers=dict(headers or {}),
+        media_type=PROBLEM_MEDIA_TYPE,
+        headers=out_headers,
     )
 
 
@@ -137,7 +193,12 @@ def _from_pydantic(errors: Sequence[Mapping[str, Any]]) -> list[FieldError]:
 async def _on_problem(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, Problem)
     return problem_response(
-        exc.status, exc.detail, slug=exc.slug, errors=exc.errors, headers=exc.headers
+        exc.status,
+        exc.detail,
+        slug=exc.slug,
+        errors=exc.errors,
+        headers=exc.headers,
+        request_id=_request_id_of(request),
     )
 
 
@@ -147,33 +208,67 @@ async def _on_validation(request: Request, exc: Exception) -> JSONResponse:
     return await _on_problem(request, problem)
 
 
+_FASTAPI_BODY_ERROR = "There was an error parsing the body"
+
+
 async def _on_http(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     detail = exc.detail if isinstance(exc.detail, str) else HTTPStatus(exc.status_code).phrase
+    if exc.status_code == 400 and detail == _FASTAPI_BODY_ERROR:  # e.g. not UTF-8: as bad JSON
+        error = FieldError(
+            loc=["body"], msg="the body is not JSON text (UTF-8 encoded)", type="json_invalid"
+        )
+        return await _on_problem(request, validation_problem([error]))
     if exc.status_code == 404 and detail == "Not Found":
         detail = f"there is no resource at {request.url.path}"
     elif exc.status_code == 405:
         detail = f"{request.method} is not allowed on {request.url.path}"
-    return problem_response(exc.status_code, detail, headers=getattr(exc, "headers", None))
+    return problem_response(
+        exc.status_code,
+        detail,
+        headers=getattr(exc, "headers", None),
+        request_id=_request_id_of(request),
+    )
 
 
 async def _on_not_found(request: Request, exc: Exception) -> JSONResponse:
-    return problem_response(404, str(exc), slug="not-found")
+    return problem_response(404, str(exc), slug="not-found", request_id=_request_id_of(request))
 
 
 async def _on_illegal(request: Request, exc: Exception) -> JSONResponse:
-    return problem_response(409, str(exc), slug="conflict")
+    return problem_response(409, str(exc), slug="conflict", request_id=_request_id_of(request))
 
 
 async def _on_unavailable(request: Request, exc: Exception) -> JSONResponse:
-    _log.error("job store unavailable: %s", exc)
-    return problem_response(503, f"the job store is unavailable: {exc}", slug="store-unavailable")
+    request_id = _request_id_of(request)
+    _log.error(
+        "job store unavailable (request %s): %s", request_id, exc, extra={"request_id": request_id}
+    )
+    return problem_response(
+        503,
+        "the job store is unavailable; try again in a moment",
+        slug="store-unavailable",
+        headers={"Retry-After": "5"},
+        request_id=request_id,
+    )
 
 
 async def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
-    _log.exception("unexpected error on %s %s", request.method, request.url.path, exc_info=exc)
+    request_id = _request_id_of(request)
+    _log.error(
+        "unexpected error on %s %s (request %s)",
+        request.method,
+        request.url.path,
+        request_id,
+        exc_info=exc,
+        extra={"request_id": request_id},
+    )
     return problem_response(
-        500, f"unexpected server error ({type(exc).__name__}); see the server log", slug="internal"
+        500,
+        f"the server failed unexpectedly while answering this request; it is logged under "
+        f"request id {request_id}: quote it when reporting the problem",
+        slug="internal",
+        request_id=request_id,
     )
 
 
@@ -188,13 +283,46 @@ def install(app: FastAPI) -> None:
     app.add_exception_handler(StoreUnavailable, _on_unavailable)
 
 
+_PROBLEM_REF = "#/components/schemas/ProblemDocument"
+
+
+def _problem_content() -> dict[str, Any]:
+    return {PROBLEM_MEDIA_TYPE: {"schema": {"$ref": _PROBLEM_REF}}}
+
+
 def _problem_schema(description: str) -> dict[str, Any]:
-    return {"model": ProblemDocument, "description": description}
+    return {"description": description, "content": _problem_content()}
 
 
 PROBLEM_RESPONSES: dict[int | str, dict[str, Any]] = {
     401: _problem_schema("Missing or unknown bearer token"),
     404: _problem_schema("No such resource (or it belongs to another user)"),
     422: _problem_schema("The request is invalid; `errors` names each field"),
+    500: _problem_schema("Unexpected server error; `request_id` names it in the server log"),
 }
 """OpenAPI descriptions of the common error responses, shared by the routers."""
+
+_FASTAPI_VALIDATION_SCHEMAS = ("HTTPValidationError", "ValidationError")
+
+
+def document_problems(openapi: dict[str, Any]) -> dict[str, Any]:
+    """Make every 4xx/5xx (and ``default``) response of an OpenAPI document what the server
+    sends: ``application/problem+json`` with the :class:`ProblemDocument` schema (FastAPI
+    would say ``application/json`` and, for 422, its own validation error schema)."""
+    schemas = openapi.setdefault("components", {}).setdefault("schemas", {})
+    problem = ProblemDocument.model_json_schema(ref_template="#/components/schemas/{model}")
+    for name, schema in problem.pop("$defs", {}).items():
+        schemas.setdefault(name, schema)
+    schemas.setdefault("ProblemDocument", problem)
+    for path_item in openapi.get("paths", {}).values():
+        for operation in path_item.values():
+            if not isinstance(operation, dict):
+                continue
+            for code, response in operation.get("responses", {}).items():
+                if str(code) == "default" or str(code)[:1] in ("4", "5"):
+                    response["content"] = _problem_content()
+    text = repr(openapi.get("paths", {}))
+    for name in _FASTAPI_VALIDATION_SCHEMAS:
+        if f"#/components/schemas/{name}'" not in text:
+            schemas.pop(name, None)
+    return openapi

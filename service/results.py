@@ -29,7 +29,7 @@ __all__ = ["ArrayEntry", "ResultsManifest", "router"]
 
 router = APIRouter(prefix="/v1/jobs", tags=["results"], responses=PROBLEM_RESPONSES)
 
-_RANGE = re.compile(r"^\s*(\d*)\s*-\s*(\d*)\s*$")
+_RANGE = re.compile(r"^\s*([0-9]{0,19})\s*-\s*([0-9]{0,19})\s*$")  # ASCII, int64
 _ZIP_BLOCK = 4 * 2**20
 _ZIP64_FROM = 2**31
 

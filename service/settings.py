@@ -35,6 +35,12 @@ class Settings(BaseSettings):
     """Server folders whose files may be registered as datasets without copying."""
     max_upload_bytes: Annotated[int, Field(ge=1)] = 200 * 2**30
     """Largest single file accepted for upload (``Tus-Max-Size``)."""
+    max_user_bytes: Annotated[int, Field(ge=1)] = 2 * 2**40
+    """Most bytes one user's datasets may declare in all (uploaded and registered files)."""
+    max_storage_bytes: Annotated[int, Field(ge=1)] = 20 * 2**40
+    """Most bytes all datasets of this server may declare in all."""
+    max_source_entries: Annotated[int, Field(ge=1)] = 100_000
+    """Most files and folders a registered server-side folder (a zarr store) may hold."""
     upload_expiry_s: Annotated[float, Field(gt=0)] = 7 * 24 * 3600.0
     """An unfinished upload is deleted this long after it was created."""
     expiry_sweep_s: Annotated[float, Field(gt=0)] = 300.0
@@ -49,6 +55,19 @@ class Settings(BaseSettings):
     """A comment line is sent on an idle event stream this often (keeps proxies open)."""
     write_buffer_bytes: Annotated[int, Field(ge=4096, le=2**30)] = 8 * 2**20
     """Bytes of an upload body gathered in memory before each write to disk."""
+    probe_cpu_s: Annotated[float, Field(gt=0, le=86400)] | None = None
+    """CPU seconds the probe of one dataset (format and value scan, in a child process) may
+    use; none = 30 s + 20 s per GiB of the stored file, at most 3600 s."""
+    probe_memory_bytes: Annotated[int, Field(ge=2**29)] = 2 * 2**30
+    """Address space the probe child of one dataset may use."""
+    probe_wall_s: Annotated[float, Field(gt=0, le=172800)] | None = None
+    """Wall-clock seconds before a probe child is killed; none = twice its CPU time + 60 s."""
+    max_concurrent_probes: Annotated[int, Field(ge=1, le=64)] = 2
+    """Probe children (format and value scans) that may run at once; more wait their turn, so
+    that many uploads finishing together cannot take more than this many × probe memory."""
+    max_job_memory_bytes: Annotated[int, Field(ge=2**26)] | None = None
+    """Largest estimated peak memory of a job accepted at submission; none = 75 % of this
+    machine's physical memory (or of its cgroup's limit)."""
 
     @field_validator("allowed_source_roots", mode="before")
     @classmethod

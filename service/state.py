@@ -2,6 +2,7 @@
 its background tasks (dataset verification, upload expiry)."""
 
 import asyncio
+import contextlib
 import logging
 from collections.abc import Coroutine
 from dataclasses import dataclass, field
@@ -13,7 +14,7 @@ from service.deps import off_loop
 from service.ingest import finalize_dataset
 from service.layout import Layout
 from service.settings import Settings
-from worker.store import DatasetStatus, JobStore
+from worker.store import DatasetStatus, IllegalTransition, JobStore, NotFound
 
 __all__ = ["ServiceState", "StateDep", "get_state"]
 
@@ -36,7 +37,14 @@ class ServiceState:
     running_hashes: dict[str, tuple[int, Any]] = field(default_factory=dict)
     digests: dict[str, str] = field(default_factory=dict)
     finalize_lock: asyncio.Lock = field(default_factory=asyncio.Lock)
+    quota_lock: asyncio.Lock = field(default_factory=asyncio.Lock)
+    """Held from the quota check of a new dataset until its record exists."""
     tasks: set[asyncio.Task] = field(default_factory=set)
+    probe_slots: asyncio.Semaphore = field(init=False)
+    """Bounds the probe children running at once (``settings.max_concurrent_probes``)."""
+
+    def __post_init__(self) -> None:
+        self.probe_slots = asyncio.Semaphore(self.settings.max_concurrent_probes)
 
     def spawn(self, coro: Coroutine[Any, Any, Any]) -> asyncio.Task:
         """Run ``coro`` in the background; it is awaited (or cancelled) at shutdown."""
@@ -66,13 +74,30 @@ class ServiceState:
             await off_loop(self.store.update_dataset, dataset_id, DatasetStatus.PROBING)
         self.spawn(self.verify(dataset_id))
 
+    async def complete_received(self, dataset_id: str) -> None:
+        """Complete the uploads of a dataset that hold all their bytes but were never marked
+        complete (the server stopped between storing the last chunk and completing it), then
+        finalize the dataset if that was all it waited for."""
+        for upload in await off_loop(self.store.list_uploads, dataset_id):
+            if upload.completed is None and upload.offset == upload.length:
+                with contextlib.suppress(NotFound, IllegalTransition):
+                    await off_loop(self.store.complete_upload, upload.id)
+        await self.maybe_finalize(dataset_id)
+
     async def verify(self, dataset_id: str) -> None:
         """Verify and probe a ``probing`` dataset (off the event loop); never raises."""
         try:
-            await off_loop(finalize_dataset, self.store, dataset_id, dict(self.digests))
+            async with self.probe_slots:
+                await off_loop(
+                    finalize_dataset, self.store, dataset_id, dict(self.digests), self.settings
+                )
         except Exception as exc:
-            _log.exception("verifying dataset %s failed", dataset_id)
-            reason = f"the server could not verify the dataset ({type(exc).__name__}: {exc})"
+            _log.exception("verifying dataset %s failed: %s", dataset_id, exc)
+            reason = (
+                "the server failed while verifying the dataset (the details are in its log "
+                f"under dataset {dataset_id}); delete it and upload it again, or tell the "
+                "administrator"
+            )
             try:
                 await off_loop(
                     self.store.update_dataset, dataset_id, DatasetStatus.INVALID, reason=reason

@@ -16,7 +16,9 @@ import contextlib
 import errno
 import fcntl
 import hashlib
+import logging
 import os
+import re
 import secrets
 from datetime import UTC, datetime, timedelta
 from email.utils import format_datetime
@@ -27,6 +29,7 @@ from fastapi import APIRouter, Request, Response
 from starlette.requests import ClientDisconnect
 
 from service.deps import CurrentUser, off_loop
+from service.limits import MAX_HEADER_DIGITS, MAX_HEADER_INT
 from service.problems import PROBLEM_RESPONSES, Problem
 from service.state import ServiceState, StateDep
 from worker.store import Dataset, DatasetStatus, NotFound, Upload
@@ -46,8 +49,70 @@ TUS_EXTENSIONS = "creation,creation-with-upload,checksum,termination,expiration"
 CHECKSUM_ALGORITHMS = ("sha256", "sha1")
 _CHECKSUM_MISMATCH = 460
 _OCTETS = "application/offset+octet-stream"
+_DIGITS = re.compile(rf"[0-9]{{1,{MAX_HEADER_DIGITS}}}")
+_log = logging.getLogger("icgd.service")
 
 router = APIRouter(prefix="/v1/uploads", tags=["uploads (tus 1.0)"], responses=PROBLEM_RESPONSES)
+
+
+def _request_header(name: str, description: str, required: bool = True, **schema: Any) -> dict:
+    return {
+        "name": name,
+        "in": "header",
+        "required": required,
+        "description": description,
+        "schema": schema or {"type": "string"},
+    }
+
+
+def _response_header(description: str, **schema: Any) -> dict:
+    return {"description": description, "schema": schema or {"type": "string"}}
+
+
+_TUS_RESUMABLE_PARAM = _request_header(
+    "Tus-Resumable",
+    f"The tus version the client speaks; must be {TUS_VERSION} (412 otherwise)",
+    type="string",
+    enum=[TUS_VERSION],
+)
+_HEADERS_DOC = {
+    "Tus-Resumable": _response_header(
+        "The tus version the server speaks", type="string", enum=[TUS_VERSION]
+    ),
+    "Upload-Offset": _response_header(
+        "Bytes the server holds durably; resume from here", type="integer", minimum=0
+    ),
+    "Upload-Expires": _response_header("When an unfinished upload is deleted (HTTP date)"),
+}
+
+
+_TUS_ERRORS = {
+    400: "A tus header is missing or malformed (the detail names it)",
+    409: "The upload's state does not allow this (the detail says why and what to do)",
+    410: "The upload expired; create it again",
+    412: f"Tus-Resumable is missing or not {TUS_VERSION}",
+    413: "More bytes than the upload's length or the server's limit",
+    415: f"The body's Content-Type is not {_OCTETS}",
+    460: "Upload-Checksum mismatch; nothing of the chunk was kept",
+    507: "The server's disk is full; nothing of the chunk was kept",
+}
+
+
+def _tus_errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """The documented error responses (problem documents) of a tus route."""
+    return {code: {"description": _TUS_ERRORS[code]} for code in codes}
+
+
+def _tus_openapi(*params: dict) -> dict[str, Any]:
+    """``openapi_extra`` of a tus route: the ``Tus-Resumable`` request header and ``params``."""
+    return {"parameters": [_TUS_RESUMABLE_PARAM, *params]}
+
+
+def _tus_success(status: int, description: str, *names: str, **more: dict) -> dict:
+    """The documented success response of a tus route, with its headers."""
+    headers = {n: _HEADERS_DOC[n] for n in ("Tus-Resumable", *names)}
+    headers.update(more)
+    return {status: {"description": description, "headers": headers}}
 
 
 def _tus_problem(status: int, detail: str, headers: dict[str, str] | None = None) -> Problem:
@@ -130,9 +195,19 @@ def _parse_int_header(request: Request, name: str) -> int | None:
     raw = request.headers.get(name)
     if raw is None:
         return None
-    if not raw.strip().isdigit():
-        raise _tus_problem(400, f"{name}: must be a non-negative integer, got {raw!r}")
-    return int(raw)
+    text = raw.strip()
+    if not _DIGITS.fullmatch(text) or int(text) > MAX_HEADER_INT:
+        shown = raw if len(raw) <= 40 else raw[:40] + "..."
+        raise _tus_problem(
+            400,
+            f"{_header_name(name)}: must be a non-negative integer of at most "
+            f"{MAX_HEADER_DIGITS} ASCII digits (0-9) not above {MAX_HEADER_INT}, got {shown!r}",
+        )
+    return int(text)
+
+
+def _header_name(name: str) -> str:
+    return "-".join(part.capitalize() for part in name.split("-"))
 
 
 async def _owned_upload(state: ServiceState, upload_id: str, user: str) -> tuple[Upload, Dataset]:
@@ -143,6 +218,16 @@ async def _owned_upload(state: ServiceState, upload_id: str, user: str) -> tuple
     if upload is None or dataset is None:
         raise _tus_problem(404, f"there is no upload {upload_id!r}")
     return upload, dataset
+
+
+async def _complete_if_received(state: ServiceState, upload: Upload) -> Upload:
+    """An upload holding all its bytes but not complete (the server stopped between the last
+    chunk and its completion) is completed now, and its dataset finalized: clients that see
+    ``Upload-Offset == Upload-Length`` send nothing more."""
+    if upload.completed is not None or upload.offset != upload.length:
+        return upload
+    await state.complete_received(upload.dataset_id)
+    return await off_loop(state.store.get_upload, upload.id) or upload
 
 
 def _check_not_expired(upload: Upload) -> None:
@@ -180,14 +265,54 @@ def _create_empty(path: Path) -> None:
     os.close(fd)
 
 
-@router.options("", status_code=204, summary="tus discovery")
+@router.options(
+    "",
+    status_code=204,
+    summary="tus discovery",
+    responses=_tus_success(
+        204,
+        "What this server speaks",
+        **{
+            "Tus-Version": _response_header("Supported tus versions"),
+            "Tus-Extension": _response_header("Supported tus extensions"),
+            "Tus-Max-Size": _response_header("Largest upload in bytes", type="integer"),
+            "Tus-Checksum-Algorithm": _response_header("Supported Upload-Checksum algorithms"),
+        },
+    ),
+)
 @router.options("/{upload_id}", status_code=204, summary="tus discovery", include_in_schema=False)
 async def tus_options(state: StateDep) -> Response:
     """The tus version, extensions, size limit and checksum algorithms of this server."""
     return Response(status_code=204, headers=_discovery_headers(state))
 
 
-@router.post("", status_code=201, summary="Create an upload for a declared file (tus creation)")
+@router.post(
+    "",
+    status_code=201,
+    summary="Create an upload for a declared file (tus creation)",
+    openapi_extra=_tus_openapi(
+        _request_header(
+            "Upload-Length",
+            "Size of the file in bytes (ASCII digits); must equal the declared size",
+            type="integer",
+            minimum=0,
+        ),
+        _request_header(
+            "Upload-Metadata",
+            "Comma-separated 'key base64(value)' pairs; 'dataset_id' and 'filename' required",
+        ),
+    ),
+    responses={
+        **_tus_success(
+            201,
+            "The upload exists at Location",
+            "Upload-Offset",
+            "Upload-Expires",
+            Location=_response_header("The upload URL to PATCH and HEAD"),
+        ),
+        **_tus_errors(400, 409, 412, 413, 460, 507),
+    },
+)
 async def tus_create(request: Request, state: StateDep, user: CurrentUser) -> Response:
     """Create (or restart) the upload of one file a dataset declared.
 
@@ -249,13 +374,31 @@ async def tus_create(request: Request, state: StateDep, user: CurrentUser) -> Re
     )
 
 
-@router.head("/{upload_id}", summary="Offset of an upload (tus core)")
+@router.head(
+    "/{upload_id}",
+    summary="Offset of an upload (tus core)",
+    openapi_extra=_tus_openapi(),
+    responses={
+        **_tus_success(
+            200,
+            "The upload's offset and length",
+            "Upload-Offset",
+            "Upload-Expires",
+            **{
+                "Upload-Length": _response_header("Size of the file in bytes", type="integer"),
+                "Upload-Metadata": _response_header("dataset_id and filename, base64-encoded"),
+            },
+        ),
+        **_tus_errors(410, 412),
+    },
+)
 async def tus_upload_head(
     upload_id: str, request: Request, state: StateDep, user: CurrentUser
 ) -> Response:
     """``Upload-Offset``: how many bytes the server holds durably; resume from there."""
     _require_tus(request)
     upload, dataset = await _owned_upload(state, upload_id, user)
+    upload = await _complete_if_received(state, upload)
     _check_not_expired(upload)
     meta = ",".join(
         f"{k} {base64.b64encode(v.encode()).decode()}"
@@ -278,9 +421,24 @@ async def tus_upload_head(
         "requestBody": {
             "required": True,
             "content": {_OCTETS: {"schema": {"type": "string", "format": "binary"}}},
-        }
+        },
+        **_tus_openapi(
+            _request_header(
+                "Upload-Offset",
+                "The offset the body starts at (ASCII digits); must equal the server's",
+                type="integer",
+                minimum=0,
+            ),
+            _request_header(
+                "Upload-Checksum",
+                "'sha256 <base64 digest>' (or sha1) of this chunk; verified before it is kept",
+                required=False,
+            ),
+        ),
     },
     responses={
+        **_tus_success(204, "The bytes are on disk", "Upload-Offset", "Upload-Expires"),
+        **_tus_errors(400, 410, 412, 415, 507),
         409: {"description": "Upload-Offset differs from the server's offset"},
         413: {"description": "More bytes than Upload-Length"},
         460: {"description": "Upload-Checksum mismatch; the offset is unchanged"},
@@ -298,6 +456,7 @@ async def tus_patch(
     if offset is None:
         raise _tus_problem(400, "Upload-Offset is required")
     upload, dataset = await _owned_upload(state, upload_id, user)
+    upload = await _complete_if_received(state, upload)
     _check_not_expired(upload)
     new_offset = await _receive_chunk(request, state, upload, offset)
     upload = await off_loop(state.store.get_upload, upload.id) or upload
@@ -307,7 +466,14 @@ async def tus_patch(
 
 
 @router.delete(
-    "/{upload_id}", status_code=204, summary="Discard an unfinished upload (tus termination)"
+    "/{upload_id}",
+    status_code=204,
+    summary="Discard an unfinished upload (tus termination)",
+    openapi_extra=_tus_openapi(),
+    responses={
+        **_tus_success(204, "The upload and its bytes are gone"),
+        **_tus_errors(409, 412),
+    },
 )
 async def tus_delete(
     upload_id: str, request: Request, state: StateDep, user: CurrentUser
@@ -487,9 +653,11 @@ async def _receive_chunk(request: Request, state: ServiceState, upload: Upload, 
         except OSError as exc:
             await off_loop(part.discard)
             full = exc.errno in (errno.ENOSPC, errno.EDQUOT)
+            if not full:
+                _log.error("writing upload %s failed", upload.id, exc_info=exc)
             raise _tus_problem(
                 507 if full else 500,
-                ("the server's disk is full" if full else f"writing the upload failed ({exc})")
+                ("the server's disk is full" if full else "the server could not write the chunk")
                 + f"; nothing of the chunk at offset {offset} was kept, retry later",
                 headers={"Upload-Offset": str(offset)},
             ) from exc

@@ -70,7 +70,7 @@ class ChildSpec:
 
     `lease_s`: lease length renewed by each heartbeat; `heartbeat_s`: at most one progress
     write per this many seconds; `checkpoint_every`: iterations between checkpoints on disk
-    (0: only when asked to stop).
+    (0: only when asked to stop); `supervisor_pid`: the parent the child must not outlive.
     """
 
     store_url: str
@@ -80,6 +80,10 @@ class ChildSpec:
     lease_s: float
     heartbeat_s: float
     checkpoint_every: int
+    supervisor_pid: int | None = None
+    """The supervisor that started the child; the child winds down once its parent is another
+    process (the supervisor died, even before the child got going). None: the parent at the
+    time the heartbeat starts (a child run in-process by tests)."""
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))

@@ -9,14 +9,22 @@ heartbeat thread renews the lease and stores the progress document at most once 
 - SIGTERM / SIGINT (or the supervisor vanished) → a checkpoint is saved, `release`;
 - lease lost → stop at once and write nothing (another worker owns the job now).
 
-User errors (`DatasetError`, an invalid config) fail the job as `user_error`, anything
-else as `system_error`.  Results: `<storage>/jobs/<id>/results.zarr` (atomic) and
+Before loading, the child probes the file and checks the config's geometry and the job's
+memory estimate against this machine (`icgd_core.memory`, the limit from
+`ICGD_MAX_JOB_MEMORY_BYTES` or 75 % of the memory); while loading, the loader's `on_block`
+callback honours cancel, stop and a lost lease after each block.
+
+User errors (`DatasetError`, an invalid config, a `ConfigError`, a `CalibrationError` about
+the data, a file no reader can parse) fail the job as `user_error`, anything else as
+`system_error`, whose detail names only a reference to the log record with the traceback.
+Results: `<storage>/jobs/<id>/results.zarr` (atomic) and
 `previews/*.png`; checkpoints: `<storage>/jobs/<id>/checkpoint` every `checkpoint_every`
 iterations, used on a later attempt.
 """
 
 from __future__ import annotations
 
+import inspect
 import logging
 import os
 import shutil
@@ -24,15 +32,17 @@ import signal
 import sys
 import threading
 import time
-import traceback
+import uuid
 from pathlib import Path
 from typing import Any
 
 import pydantic
 
+from icgd_core.calibration import CalibrationError
 from icgd_core.checkpoint import Checkpoint
-from icgd_core.config import ConfigError, ReconstructionConfig
-from icgd_core.io import DatasetError, load_dataset
+from icgd_core.config import ConfigError, ReconstructionConfig, check_geometry
+from icgd_core.io import DatasetError, load_dataset, probe_file
+from icgd_core.memory import check_job_memory, default_memory_limit_bytes
 from icgd_core.results import write_results
 from icgd_core.workflow import ReconstructionStopped, Stage, reconstruct, stage_plan
 from worker._protocol import SPEC_ENV, ChildExit, ChildSpec
@@ -43,6 +53,13 @@ from worker.store import ErrorKind, JobStatus, JobStore, StoreError, open_store
 __all__ = ["main", "run_job", "stage_specs"]
 
 _log = logging.getLogger("icgd.worker.child")
+
+MEMORY_LIMIT_ENV = "ICGD_MAX_JOB_MEMORY_BYTES"
+"""Environment variable with the largest job memory estimate a child accepts (bytes); unset =
+75 % of this machine's memory (the service's `max_job_memory_bytes` reads the same name)."""
+# What a reader raises on a file it cannot parse (a garbage header, a truncated structure):
+# the user's file, not the server's fault.
+_UNREADABLE = (ValueError, SyntaxError, EOFError, OverflowError, KeyError, OSError)
 
 
 class _Cancelled(Exception):
@@ -92,13 +109,35 @@ def _user_error(exc: BaseException) -> str | None:
         return f"invalid config: {problems}"
     if isinstance(exc, DatasetError | ConfigError):
         return str(exc)
+    if isinstance(exc, CalibrationError):  # the data cannot be calibrated: the message says why
+        return f"calibration failed: {exc}"
     return None
 
 
-def _system_detail(exc: BaseException) -> str:
-    frames = traceback.extract_tb(exc.__traceback__)
-    where = f" (at {Path(frames[-1].filename).name}:{frames[-1].lineno})" if frames else ""
-    return f"{type(exc).__name__}: {exc}{where}"
+def _system_detail(reference: str) -> str:
+    """The user-facing detail of an internal error: a reference, never the exception."""
+    return (
+        f"internal error while running the job (reference {reference}); the worker's log has "
+        "the details under that reference: tell the administrator, or try again"
+    )
+
+
+def _memory_limit_bytes() -> int | None:
+    text = os.environ.get(MEMORY_LIMIT_ENV, "").strip()
+    if text:
+        try:
+            return int(text)
+        except ValueError:
+            _log.warning("ignoring %s=%r: not a whole number of bytes", MEMORY_LIMIT_ENV, text)
+    return default_memory_limit_bytes()
+
+
+def _takes_on_block() -> bool:
+    """Whether this `load_dataset` reports each block (`on_block=`)."""
+    try:
+        return "on_block" in inspect.signature(load_dataset).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 class _Heartbeater:
@@ -112,7 +151,7 @@ class _Heartbeater:
         self._done = threading.Event()
         self._written = -1
         self._last_ok = time.monotonic()
-        self._parent = os.getppid()
+        self._parent = os.getppid() if spec.supervisor_pid is None else spec.supervisor_pid
         self._final: bool | None = None
         self._thread = threading.Thread(target=self._loop, name="icgd-heartbeat", daemon=True)
 
@@ -224,8 +263,14 @@ class _Job:
             detail = _user_error(exc)
             if detail is not None:
                 return self.fail(ErrorKind.USER_ERROR, detail)
-            _log.exception("job %s: unexpected error", self.spec.job_id)
-            return self.fail(ErrorKind.SYSTEM_ERROR, _system_detail(exc))
+            reference = uuid.uuid4().hex[:12]
+            _log.error(
+                "job %s: unexpected error (reference %s)",
+                self.spec.job_id,
+                reference,
+                exc_info=exc,
+            )
+            return self.fail(ErrorKind.SYSTEM_ERROR, _system_detail(reference))
 
     def _run(self, job: Any) -> ChildExit:
         config = ReconstructionConfig.model_validate(job.config)
@@ -233,6 +278,7 @@ class _Job:
         self.tracker = ProgressTracker(stages, total, previous=job.progress)
         self.tracker.set_message("loading dataset")
         self.heart = _Heartbeater(self.store, self.spec, self.tracker, self.flags)
+        self.heart.beat()  # learn at once of a cancel requested before the child started
         self.heart.start()
         self.dir.mkdir(parents=True, exist_ok=True)
         record = self.store.get_dataset(job.dataset_id)
@@ -240,7 +286,10 @@ class _Job:
             raise DatasetError(
                 f"dataset {job.dataset_id} has no file on the server; upload it again"
             )
-        dataset = load_dataset(record.files[0]["path"], config.data, config.experiment)
+        try:
+            dataset = self._load(record.files[0], config)
+        except (_Cancelled, _Stop) as cause:  # while loading: nothing to save
+            return self._stopped(cause, None, {})
         attrs = {
             "job_id": job.id,
             "dataset_id": job.dataset_id,
@@ -271,6 +320,48 @@ class _Job:
         path = self._write(result, attrs)
         self.tracker.complete()
         return self._settle("finish", path)
+
+    def _load(self, entry: dict[str, Any], config: ReconstructionConfig) -> Any:
+        """Probe the file, check geometry and memory, then load it block by block; a file
+        that no reader can parse is a `DatasetError` naming it (the traceback is logged)."""
+        path = entry["path"]
+        name = str(entry.get("name") or Path(path).name)
+        try:
+            info = probe_file(path, config.data)
+            if info.scan_shape is not None:
+                check_geometry(config, info.pattern_shape, info.scan_shape)
+                limit = _memory_limit_bytes()
+                if limit is not None:
+                    check_job_memory(
+                        config,
+                        info.scan_shape,
+                        info.pattern_shape,
+                        limit,
+                        load_bytes=getattr(info, "load_bytes", None),
+                    )
+            if not _takes_on_block():
+                self._on_block(0.0)
+                return load_dataset(path, config.data, config.experiment)
+            return load_dataset(path, config.data, config.experiment, on_block=self._on_block)
+        except DatasetError as exc:  # name the file as the user knows it, not the server path
+            raise DatasetError(str(exc).replace(str(path), name)) from exc
+        except (ConfigError, _Cancelled, _Stop, _LeaseLost, MemoryError):
+            raise
+        except _UNREADABLE as exc:
+            _log.warning("job %s: %s cannot be read", self.spec.job_id, path, exc_info=exc)
+            raise DatasetError(
+                f"{name}: the file cannot be read as config.data says "
+                f"({str(exc).replace(str(path), name)}); check data.format and "
+                "data.dataset_path, or re-save the file and upload it again"
+            ) from exc
+
+    def _on_block(self, fraction: float) -> None:
+        """After each block the loader reads: progress, and stop for cancel, stop, lost lease."""
+        if self.tracker is not None:
+            self.tracker.set_message(f"loading dataset ({100 * fraction:.0f} %)")
+        self.flags.check()
+        if self.flags.stop.is_set():
+            raise _Stop()
 
     def _stopped(self, cause: BaseException, partial: Any, attrs: dict[str, Any]) -> ChildExit:
         if isinstance(cause, _LeaseLost):

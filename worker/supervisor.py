@@ -227,6 +227,7 @@ class Supervisor:
             lease_s=self._settings.lease_s,
             heartbeat_s=self._settings.heartbeat_s,
             checkpoint_every=self._settings.checkpoint_every,
+            supervisor_pid=os.getpid(),
         )
         log = open(log_path, "ab")  # noqa: SIM115 - closed when the child is reaped
         try:

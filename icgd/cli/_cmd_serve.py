@@ -61,6 +61,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from icgd.cli import EXIT_FAILED, EXIT_USAGE
     from service.app import OpenModeRefused, check_open_mode, create_app
+    from service.problems import RequestIdLogFilter
     from service.settings import Settings
     from worker.store import StoreError, open_store
 
@@ -82,7 +83,11 @@ def _run(args: argparse.Namespace) -> int:
         print(f"icgd serve: {exc}", file=sys.stderr)
         return EXIT_USAGE
 
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(message)s")
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(name)s [%(request_id)s] %(message)s"
+    )
+    for handler in logging.getLogger().handlers:  # every record, in a request or not
+        handler.addFilter(RequestIdLogFilter())
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     supervisor = supervisor_thread = None

@@ -149,7 +149,6 @@ def wait_dataset(client: httpx.Client, dataset_id: str, timeout_s: float = 30.0)
         time.sleep(0.05)
 
 
-
 def read_events(lines: Iterable[str]) -> list[tuple[str, Any]]:
     """The Server-Sent Events in the lines of a ``text/event-stream`` body: (event name, its
     JSON data), in order."""

@@ -232,3 +232,70 @@ def test_a_frame_stack_reads_its_scan_shape_from_the_dataset(live, tmp_path):
         assert r.status_code == 422
         assert r.json()["errors"][0]["loc"] == ["body", "config", "data", "scan_shape"]
         assert "stack of 15 frames" in r.json()["detail"]
+
+
+@pytest.mark.parametrize("step", [50.0, 10000.0])
+def test_a_scan_step_without_overlap_is_422_naming_the_step(live, dataset, step):
+    """Both reported cases: 10000 Å (a 2 TiB object) and 50 Å (NaN), the probe being ≈ 3.4 Å
+    across in its 22 Å window (80 kV, 30 mrad, in focus)."""
+    with live.client() as c:
+        r = c.post(
+            "/v1/jobs",
+            json={
+                "dataset_id": dataset["id"],
+                "config": example_config(experiment={"scan_step_A": step}),
+            },
+        )
+        assert r.status_code == 422, r.text
+        error = r.json()["errors"][0]
+        assert error["loc"] == ["body", "config", "experiment", "scan_step_A"]
+        assert "probe's diameter (≈ 3.40 Å" in error["msg"]
+        assert "overlapping illumination" in error["msg"]
+        assert c.get("/v1/jobs").json()["total"] == 0
+        ok = example_config(experiment={"scan_step_A": 3.0})  # below the diameter: accepted
+        assert c.post("/v1/jobs", json={"dataset_id": dataset["id"], "config": ok}).is_success
+
+
+def test_a_job_that_cannot_fit_in_memory_is_422_naming_the_field(tmp_path):
+    # 300 MiB: the 4x4 job fits on the detector grid; at upsample 4 its 256-px windows' batch
+    # buffers do not
+    with live_server(tmp_path / "s", max_job_memory_bytes=300 * 2**20) as live, live.client() as c:
+        dataset_id = ready_dataset(c, tmp_path)["id"]
+        submit(c, dataset_id)
+        config = example_config(engine={"upsample": 4})
+        r = c.post("/v1/jobs", json={"dataset_id": dataset_id, "config": config})
+        assert r.status_code == 422, r.text
+        error = r.json()["errors"][0]
+        assert error["loc"] == ["body", "config", "engine", "upsample"]
+        assert "a job may use at most 0.293 GiB here" in error["msg"]
+        assert c.get("/v1/jobs").json()["total"] == 1
+
+
+def test_labels_are_bounded_in_size(live, dataset):
+    from service.limits import MAX_LABELS_BYTES
+
+    labels = {f"k{i}": "x" * 600 for i in range(30)}  # 30 keys (≤ 32) but ~18 KiB
+    with live.client() as c:
+        body = {"dataset_id": dataset["id"], "config": example_config(), "labels": labels}
+        r = c.post("/v1/jobs", json=body)
+        assert r.status_code == 422, r.text
+        assert r.json()["errors"][0]["loc"] == ["body", "labels"]
+        assert f"at most {MAX_LABELS_BYTES}" in r.json()["detail"]
+        body["labels"] = {f"k{i}": "x" * 400 for i in range(30)}  # ~12 KiB: fine
+        assert c.post("/v1/jobs", json=body).status_code == 201
+
+
+def test_paging_offset_is_bounded(live):
+    from service.limits import MAX_PAGE_OFFSET
+
+    with live.client() as c:
+        for offset in (2**63, MAX_PAGE_OFFSET + 1):
+            r = c.get("/v1/jobs", params={"offset": offset})
+            assert r.status_code == 422, r.text
+            assert r.json()["errors"][0]["loc"] == ["query", "offset"]
+        r = c.get("/v1/jobs", params={"offset": MAX_PAGE_OFFSET})
+        assert r.status_code == 200
+        assert r.json()["items"] == []
+        schema = c.get("/openapi.json").json()["paths"]["/v1/jobs"]["get"]["parameters"]
+        offset = next(p for p in schema if p["name"] == "offset")
+        assert offset["schema"]["maximum"] == MAX_PAGE_OFFSET

@@ -80,6 +80,10 @@ def test_head_and_ranges(live, finished):
         assert bad.status_code == 416
         assert bad.headers["content-type"] == "application/problem+json"
         assert c.get(key, headers={"Range": "bytes=x-y"}).status_code == 400
+        for hostile in ("bytes=" + "1" * 5000 + "-", "bytes=0-" + "9" * 20, "bytes=٣-٤"):
+            r = c.get(key, headers={"Range": hostile.encode()})  # ASCII digits, int64 only
+            assert r.status_code == 400, hostile
+            assert r.headers["content-type"] == "application/problem+json"
         meta = c.get(job["links"]["zarr"] + "/zarr.json")
         assert meta.headers["content-type"] == "application/json"
 

@@ -228,11 +228,16 @@ def test_claim_takes_an_expired_job_directly(store: JobStore) -> None:
 
 
 def test_a_heartbeat_keeps_the_lease_alive(store: JobStore) -> None:
+    # Store-side timestamps, not sleeps: each heartbeat asks for 10 s more than the last, so
+    # the stored expiry must move forward however slowly the machine runs.
     job = _job(store)
-    store.claim("w1", 2 * SHORT_LEASE_S)
-    for _ in range(4):  # 4 x 0.1 s > the initial lease
-        time.sleep(SHORT_LEASE_S * 2 / 3)
-        assert store.heartbeat(job.id, "w1", 2 * SHORT_LEASE_S).lease_held
+    store.claim("w1", 30)
+    expires = store.get_job(job.id).lease_expires
+    for extra_s in (10, 20, 30):
+        assert store.heartbeat(job.id, "w1", 30 + extra_s).lease_held
+        renewed = store.get_job(job.id).lease_expires
+        assert renewed > expires
+        expires = renewed
     assert store.reclaim_expired() == []
     assert store.get_job(job.id).worker_id == "w1"
 

@@ -1,0 +1,240 @@
+"""How much memory a reconstruction job needs, estimated before any pattern is read.
+
+The service refuses a job whose estimate exceeds what a worker may use (a 422 naming the field
+to change) and the worker child checks again before loading, so that a job that cannot fit
+fails as the user's mistake with the fix instead of as a ``MemoryError`` hours later.
+
+The estimate is an upper bound of the arrays that are alive at the same time, in bytes:
+
+- **patterns**: the loaded float32 ``(N, K, K)`` stack (or the loader's own figure,
+  ``load_bytes``), the engine's amplitudes ``√I`` (in the engine's real precision) and, when
+  calibration is enabled, the transposed copy it may make;
+- **object**: complex ``(H, W)`` over the field of view, i.e. the scan's extent plus one
+  probe window, the engine's halo and its margin (``8 px + 10 %`` of the extent), on the
+  reconstruction grid (``engine.upsample`` included), times :data:`OBJECT_COPIES`
+  (engine state, deformed object, checkpoint snapshot, the constraints' double-precision FFT,
+  the results);
+- **engine**: the probe (``(u K)²`` complex, :data:`PROBE_COPIES` of it) and the batch work
+  buffers (at most ``2²⁰`` window pixels per batch, or one window when a window is larger);
+- :data:`PROCESS_BASE_BYTES` for the interpreter and its libraries.
+"""
+
+import math
+import os
+from dataclasses import dataclass
+
+from icgd_core.config import ConfigError, Precision, ReconstructionConfig
+from icgd_core.physics import real_space_pixel_A
+
+__all__ = [
+    "OBJECT_COPIES",
+    "PROBE_COPIES",
+    "PROCESS_BASE_BYTES",
+    "MemoryEstimate",
+    "check_job_memory",
+    "default_memory_limit_bytes",
+    "estimate_job_memory",
+    "estimate_job_memory_bytes",
+]
+
+OBJECT_COPIES = 8
+"""Object-sized complex arrays alive at once (state, deformation, snapshot, FFTs, results)."""
+PROBE_COPIES = 8
+"""Probe-sized complex arrays alive at once (probe, its update, snapshot, results)."""
+PROCESS_BASE_BYTES = 256 * 2**20
+"""The worker process before any array: interpreter, NumPy, SciPy, h5py, zarr."""
+
+_HALO_PX = 1  # icgd_core.engine.grid.HALO_PX (not imported: that would load SciPy)
+_BATCH_ELEMENTS = 1 << 20  # icgd_core.engine.epie._BUFFER_ELEMENTS: window pixels per batch
+_MARGIN_PX = 8  # icgd_core.engine.state.initial_state: 8 px + 10 % of the scan's extent
+_MARGIN_FRACTION = 0.1
+_CALIBRATION_COPIES = 1  # apply_to_patterns transposes into a new float32 stack
+_FLOAT32 = 4
+_GIB = 2**30
+
+
+@dataclass(frozen=True)
+class MemoryEstimate:
+    """The memory a job needs, in bytes, by what holds it (see the module docstring)."""
+
+    patterns: int
+    """Loaded patterns, the engine's amplitudes and calibration's transposed copy."""
+    object: int
+    """Object-sized arrays over the field of view."""
+    engine: int
+    """Probe copies and batch work buffers."""
+    base: int
+    """The process itself."""
+    object_shape: tuple[int, int]
+    """``(H, W)`` pixels of the object grid."""
+    pixel_size_A: float
+    """Object pixel (reconstruction grid, upsampling included), Å."""
+    field_of_view_A: tuple[float, float]
+    """Extent of the scan positions ``(y, x)``, Å."""
+
+    @property
+    def total(self) -> int:
+        """Everything at once, in bytes."""
+        return self.patterns + self.object + self.engine + self.base
+
+
+def _extent_A(config: ReconstructionConfig, scan_shape: tuple[int, int]) -> tuple[float, float]:
+    """Bounding box ``(y, x)`` in Å of the (rotated) nominal raster."""
+    exp = config.experiment
+    ly = (scan_shape[0] - 1) * exp.scan_step_A
+    lx = (scan_shape[1] - 1) * exp.scan_step_A
+    theta = math.radians(exp.scan_rotation_deg)
+    c, s = abs(math.cos(theta)), abs(math.sin(theta))
+    return c * ly + s * lx, s * ly + c * lx
+
+
+def estimate_job_memory(
+    config: ReconstructionConfig,
+    scan_shape: tuple[int, int],
+    pattern_shape: tuple[int, int],
+    *,
+    load_bytes: int | None = None,
+) -> MemoryEstimate:
+    """The memory a reconstruction of ``config`` on a ``scan_shape`` scan of ``pattern_shape``
+    patterns (after crop and bin) needs at its peak, by part.
+
+    ``load_bytes``: what the loader says it allocates (``DatasetInfo.load_bytes``) when known;
+    otherwise the float32 stack. Positions are taken as the nominal raster of the config's
+    step and rotation.
+    """
+    ny, nx = (int(v) for v in scan_shape)
+    ky, kx = (int(v) for v in pattern_shape)
+    n = ny * nx
+    double = config.engine.precision is Precision.DOUBLE
+    real_item = 8 if double else 4
+    complex_item = 2 * real_item
+    upsample = int(config.engine.upsample)
+    detector = max(ky, kx)
+    window = detector * upsample
+    pixel_invA = config.experiment.pixel_invA * config.data.detector_bin
+    pixel_A = real_space_pixel_A(detector, pixel_invA) / upsample
+
+    stack = n * ky * kx * _FLOAT32
+    loaded = int(load_bytes) if load_bytes is not None and load_bytes > 0 else stack
+    copies = _CALIBRATION_COPIES if config.calibration.enabled else 0
+    patterns = loaded + n * ky * kx * real_item + copies * stack
+
+    ey, ex = _extent_A(config, (ny, nx))
+    extent_px = max(ey, ex) / pixel_A
+    margin = _MARGIN_PX + math.ceil(_MARGIN_FRACTION * extent_px)
+    pad = window + 2 * (margin + _HALO_PX) + 2
+    shape = (math.ceil(ey / pixel_A) + pad, math.ceil(ex / pixel_A) + pad)
+    obj = OBJECT_COPIES * shape[0] * shape[1] * complex_item
+
+    capacity = max(1, _BATCH_ELEMENTS // (window * window))
+    if config.engine.batch_size is not None:
+        capacity = min(capacity, int(config.engine.batch_size))
+    capacity = min(capacity, n)
+    halo = window + 2 * _HALO_PX
+    per_window = complex_item * (halo * halo + 3 * window * window + 4 * window * halo)
+    upsampled = 2 * window * window if upsample > 1 else 0  # window-sized factor, real buffer
+    per_window += real_item * (2 * detector * detector + upsampled)
+    engine = PROBE_COPIES * window * window * complex_item + capacity * per_window
+
+    return MemoryEstimate(
+        patterns=int(patterns),
+        object=int(obj),
+        engine=int(engine),
+        base=PROCESS_BASE_BYTES,
+        object_shape=(int(shape[0]), int(shape[1])),
+        pixel_size_A=float(pixel_A),
+        field_of_view_A=(float(ey), float(ex)),
+    )
+
+
+def estimate_job_memory_bytes(
+    config: ReconstructionConfig,
+    scan_shape: tuple[int, int],
+    pattern_shape: tuple[int, int],
+    *,
+    load_bytes: int | None = None,
+) -> int:
+    """:func:`estimate_job_memory`'s total, in bytes."""
+    return estimate_job_memory(config, scan_shape, pattern_shape, load_bytes=load_bytes).total
+
+
+def _gib(n: float) -> str:
+    return f"{n / _GIB:.3g} GiB"
+
+
+def check_job_memory(
+    config: ReconstructionConfig,
+    scan_shape: tuple[int, int],
+    pattern_shape: tuple[int, int],
+    limit_bytes: int,
+    *,
+    load_bytes: int | None = None,
+) -> MemoryEstimate:
+    """The estimate, or :class:`ConfigError` naming the field to change when it exceeds
+    ``limit_bytes``: ``experiment.scan_step_A`` (or ``engine.upsample``) when the object over
+    the field of view dominates, ``data.detector_bin`` when the patterns do, ``engine.upsample``
+    (or ``data.detector_bin``) when the probe window's buffers do."""
+    est = estimate_job_memory(config, scan_shape, pattern_shape, load_bytes=load_bytes)
+    if est.total <= limit_bytes:
+        return est
+    ny, nx = scan_shape
+    need = (
+        f"the job needs about {_gib(est.total)} of memory (patterns {_gib(est.patterns)}, "
+        f"object {_gib(est.object)}, probe and buffers {_gib(est.engine)}) but a job may use at "
+        f"most {_gib(limit_bytes)} here"
+    )
+    upsample = config.engine.upsample
+    largest = max(
+        ("patterns", est.patterns),
+        ("object", est.object),
+        ("engine", est.engine),
+        key=lambda part: part[1],
+    )[0]
+    if largest == "object":
+        ey, ex = est.field_of_view_A
+        h, w = est.object_shape
+        view = (
+            f"the field of view ({ny}×{nx} positions at {config.experiment.scan_step_A:g} Å = "
+            f"{ey:.4g} × {ex:.4g} Å) is a {h}×{w}-pixel object at {est.pixel_size_A:.3g} Å"
+        )
+        if upsample > 1:
+            raise ConfigError(
+                f"engine.upsample: {need}; {view}: lower engine.upsample (now {upsample})"
+            )
+        raise ConfigError(
+            f"experiment.scan_step_A: {need}; {view}: check the scan step (in Å) and the scan "
+            "shape, or reconstruct a smaller part of the scan"
+        )
+    if largest == "engine" and upsample > 1:
+        raise ConfigError(
+            f"engine.upsample: {need}; the {upsample}× finer grid makes each probe window "
+            f"{upsample * max(pattern_shape)} px: lower engine.upsample"
+        )
+    raise ConfigError(
+        f"data.detector_bin: {need}; {ny * nx} patterns of {pattern_shape[0]}×{pattern_shape[1]} "
+        "pixels: bin the detector (data.detector_bin) or crop it (data.detector_crop_px)"
+    )
+
+
+def _cgroup_limit_bytes() -> int | None:
+    """The memory limit of this process's cgroup (v2 ``memory.max`` or v1), if any."""
+    for path in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            with open(path) as fh:
+                text = fh.read().strip()
+        except OSError:
+            continue
+        if text.isdigit() and int(text) < 2**60:
+            return int(text)
+    return None
+
+
+def default_memory_limit_bytes(fraction: float = 0.75) -> int | None:
+    """``fraction`` of this machine's physical memory (or of its cgroup's limit, when lower);
+    none when the platform does not say."""
+    try:
+        physical = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        physical = None
+    limits = [v for v in (physical, _cgroup_limit_bytes()) if v]
+    return int(fraction * min(limits)) if limits else None
