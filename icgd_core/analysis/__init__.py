@@ -1,5 +1,19 @@
-"""Analyses of reconstructions: the precision of atom-column positions (DESIGN §4.7)."""
+"""Analyses of reconstructions: the precision of atom-column positions (DESIGN §4.7) and the
+Cramér–Rao bounds of the scan positions (:mod:`.fisher`)."""
 
+from icgd_core.analysis.fisher import (
+    AffineBound,
+    ScanBound,
+    affine_bound,
+    affine_fisher,
+    counts_and_derivatives,
+    dose_scale,
+    expected_counts,
+    position_crb,
+    position_fisher,
+    rms_position_bound_A,
+    scan_bound,
+)
 from icgd_core.analysis.precision import (
     BondStatistics,
     ColumnFit,
@@ -17,17 +31,28 @@ from icgd_core.analysis.precision import (
 )
 
 __all__ = [
+    "AffineBound",
     "BondStatistics",
     "ColumnFit",
     "ColumnFitOptions",
     "LatticeFit",
     "PrecisionOptions",
     "PrecisionReport",
+    "ScanBound",
+    "affine_bound",
+    "affine_fisher",
     "bond_statistics",
     "classify_species",
+    "counts_and_derivatives",
+    "dose_scale",
+    "expected_counts",
     "find_column_guesses",
     "fit_columns",
     "lattice_displacements",
+    "position_crb",
+    "position_fisher",
     "precision_analysis",
+    "rms_position_bound_A",
+    "scan_bound",
     "weak_phase_rad",
 ]
