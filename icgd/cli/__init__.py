@@ -35,6 +35,7 @@ _COMMAND_MODULES = (
     "cancel",
     "download",
     "demo",
+    "inspect",
 )
 
 

@@ -65,6 +65,13 @@ def register(subparsers) -> None:
         "beyond its edge is lost as on a real detector (default 1; reconstruct with "
         "engine.upsample = U)",
     )
+    parser.add_argument(
+        "--defocus",
+        type=float,
+        default=0.0,
+        metavar="A",
+        help="probe defocus in Å, as experiment.defocus_A (C10 = −defocus; default 0, in focus)",
+    )
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     parser.set_defaults(run=_run)
 
@@ -80,8 +87,13 @@ def _run(args) -> int:
         crystal = CrystalParams() if args.column_sigma is None else CrystalParams(
             column_sigma_A=args.column_sigma
         )
-        params = SimulationParams(scan_shape=(args.scan, args.scan), dose_e_per_A2=args.dose,
-                                  oversample=args.oversample, crystal=crystal)
+        params = SimulationParams(
+            scan_shape=(args.scan, args.scan),
+            dose_e_per_A2=args.dose,
+            oversample=args.oversample,
+            crystal=crystal,
+            defocus_A=args.defocus,
+        )
         sim = simulate(ErrorCase(args.case), params, np.random.default_rng(args.seed))
     except ValueError as exc:
         print(f"icgd simulate: {exc}", file=sys.stderr)
@@ -94,6 +106,7 @@ def _run(args) -> int:
     print(
         f"{path}: {args.case}, {args.scan}×{args.scan} scan at {params.scan_step_A} Å, "
         f"{params.detector_px}×{params.detector_px} detector, "
+        + ("in focus, " if params.defocus_A == 0 else f"{params.defocus_A:g} Å defocus, ")
         + ("noise-free" if args.dose is None else f"{args.dose:g} e/Å²")
         + f"; {sim.errors.description()}"
     )

@@ -12,8 +12,15 @@ from typing import Any
 
 import numpy as np
 
-from icgd_core.config import DataFormat
+from icgd_core.config import AxisOrder, DataFormat, DetectorTransform
 from icgd_core.io.errors import DatasetError
+from icgd_core.io.layout import (
+    MAX_DETECTOR_PX,
+    MIN_DETECTOR_PX,
+    apply_detector_transform,
+    logical_shape,
+    transformed_frame_shape,
+)
 
 __all__ = [
     "BOMB_MIN_BYTES",
@@ -28,8 +35,6 @@ __all__ = [
     "scan_shape_suggestions",
 ]
 
-MIN_DETECTOR_PX = 8
-MAX_DETECTOR_PX = 4096
 MAX_FRAMES = 2**26
 # Counted detector data compress 10–100× (sparse frames, bitshuffle/LZ4); a dataset that
 # declares more than 1000 times the bytes it stores is a decompression bomb or a fill-value
@@ -40,7 +45,14 @@ BOMB_MIN_BYTES = 256 << 20
 
 
 class FrameSource:
-    """Frames of one dataset, read lazily. ``close()`` releases the file."""
+    """Frames of one dataset, read lazily. ``close()`` releases the file.
+
+    ``axis_order`` is the stored array's concrete order (:func:`icgd_core.io.layout.
+    resolve_axis_order`); ``shape`` is the loader's view of it, frames (scan) first, with
+    ``detector_transform`` applied to the detector axes; ``stored_shape`` is as stored.
+    ``declared_scan_shape``: a scan shape the file's metadata declares for a frame stack
+    (a Merlin .hdr), used when ``data.scan_shape`` is not set.
+    """
 
     def __init__(
         self,
@@ -56,6 +68,10 @@ class FrameSource:
         dtype: np.dtype | None = None,
         close: Callable[[], None] | None = None,
         size_bytes: int = 0,
+        axis_order: AxisOrder = AxisOrder.FRAMES_FIRST,
+        detector_transform: DetectorTransform = DetectorTransform.IDENTITY,
+        declared_scan_shape: tuple[int, int] | None = None,
+        describe: Callable[[], dict[str, Any]] | None = None,
     ):
         self.format = format
         self.path = path
@@ -67,8 +83,17 @@ class FrameSource:
         self._read_positions = read_positions
         self._read_frames_override = read_frames
         self._close = close
-        self.shape = tuple(int(s) for s in (array.shape if shape is None else shape))
+        self.stored_shape = tuple(int(s) for s in (array.shape if shape is None else shape))
+        self.shape = self.stored_shape
         self.dtype = np.dtype(array.dtype if dtype is None else dtype)
+        self.axis_order = AxisOrder(axis_order)
+        self.detector_transform = DetectorTransform(detector_transform)
+        self.declared_scan_shape = declared_scan_shape
+        self._describe = describe
+        if len(self.stored_shape) in (3, 4):
+            view = logical_shape(self.stored_shape, self.axis_order)
+            det = transformed_frame_shape((view[-2], view[-1]), self.detector_transform)
+            self.shape = (*view[:-2], *det)
         self._check_layout()
 
     # ---- layout -------------------------------------------------------------------------------
@@ -76,7 +101,7 @@ class FrameSource:
         rank = len(self.shape)
         if rank not in (3, 4):
             raise DatasetError(
-                f"{self.location} has rank {rank} (shape {self.shape}); need a 4D datacube "
+                f"{self.location} has rank {rank} (shape {self.stored_shape}); need a 4D datacube "
                 "(scan_y, scan_x, det_y, det_x) or a 3D frame stack (frames, det_y, det_x) with "
                 "data.scan_shape; check data.dataset_path",
                 path=self.path,
@@ -96,8 +121,9 @@ class FrameSource:
         ):
             raise DatasetError(
                 f"{self.location}: detector frames of {ky}×{kx} pixels are out of range (expected "
-                f"{MIN_DETECTOR_PX}–{MAX_DETECTOR_PX} per side); the axes may be in another "
-                "order, or data.dataset_path names the wrong dataset",
+                f"{MIN_DETECTOR_PX}–{MAX_DETECTOR_PX} per side, shape {self.stored_shape} read "
+                f"as {self.axis_order.value}); the axes may be in another order (set "
+                "data.axis_order), or data.dataset_path names the wrong dataset",
                 path=self.path,
                 dataset=self.dataset_path,
             )
@@ -134,14 +160,7 @@ class FrameSource:
     def read_frames(self, start: int, stop: int) -> np.ndarray:
         """Frames ``[start, stop)`` by flat index, ``(n, det_y, det_x)`` in the stored dtype."""
         try:
-            if self._read_frames_override is not None:
-                return self._read_frames_override(start, stop)
-            if len(self.shape) == 3:
-                return np.asarray(self._array[start:stop])
-            nx = self.shape[1]
-            row0, row1 = start // nx, -(-stop // nx)
-            block = np.asarray(self._array[row0:row1]).reshape(-1, *self.frame_shape)
-            return block[start - row0 * nx : stop - row0 * nx]
+            return apply_detector_transform(self._read_stored(start, stop), self.detector_transform)
         except DatasetError:
             raise
         except Exception as exc:  # readers raise many types (codecs, HDF5, OS); name them all
@@ -152,11 +171,35 @@ class FrameSource:
                 dataset=self.dataset_path,
             ) from exc
 
+    def _read_stored(self, start: int, stop: int) -> np.ndarray:
+        """Frames ``[start, stop)`` in the recorded orientation, ``(n, det_y, det_x)``."""
+        if self._read_frames_override is not None:
+            return self._read_frames_override(start, stop)
+        order = self.axis_order
+        if order is AxisOrder.FRAMES_FIRST:
+            return np.asarray(self._array[start:stop])
+        if order is AxisOrder.FRAMES_LAST:  # (det_y, det_x, frames)
+            return np.moveaxis(np.asarray(self._array[:, :, start:stop]), -1, 0)
+        nx = self.shape[1]
+        row0, row1 = start // nx, -(-stop // nx)
+        if order is AxisOrder.DET_DET_SCAN_SCAN:  # (det_y, det_x, scan_y, scan_x)
+            block = np.asarray(self._array[:, :, row0:row1]).transpose(2, 3, 0, 1)
+        else:
+            block = np.asarray(self._array[row0:row1])
+        block = block.reshape(-1, *block.shape[-2:])
+        return block[start - row0 * nx : stop - row0 * nx]
+
     def read_positions(self, name: str) -> np.ndarray | None:
         """The array at ``name`` in the same file, or none when absent (or unsupported)."""
         if self._read_positions is None:
             return None
         return self._read_positions(name)
+
+    def describe(self) -> dict[str, Any]:
+        """What the file says about the acquisition, without reading frames: ``{"metadata":
+        {energy_eV, semiangle_mrad, ...}, "header": {raw fields}, "layout": ...}`` (see
+        :func:`icgd_core.io.read_metadata`); empty when the format says nothing."""
+        return {} if self._describe is None else self._describe()
 
     def close(self) -> None:
         """Release the file."""

@@ -1,6 +1,7 @@
 """Load a dataset into the engine's layout: float32 ``(N, K, K)`` patterns, ifftshifted once.
 
-One pass over the file, a block of scan rows at a time: read, drop fly-back columns, crop, bin,
+One pass over the file, a block of scan rows at a time: read (in the stored axis order, each
+frame reoriented by ``data.detector_transform``), drop fly-back columns, crop, bin,
 check for NaN/Inf, negative and empty patterns, ifftshift, store. A large memory-mapped file is
 therefore read once.
 """
@@ -17,6 +18,7 @@ from icgd_core.config import DataConfig, DataFormat, ExperimentConfig
 from icgd_core.conventions import REAL
 from icgd_core.io._source import FrameSource, physical_memory_bytes
 from icgd_core.io.errors import DatasetError
+from icgd_core.io.layout import resolve_axis_order
 from icgd_core.io.positions import raster_positions
 from icgd_core.io.probe_file import (
     LOAD_BLOCK_BYTES,
@@ -367,12 +369,18 @@ def load_dataset(
 def dataset_from_simulation(sim: "Simulation", data: DataConfig | None = None) -> Dataset:
     """The :class:`Dataset` that loading ``sim``'s HDF5 file would give, without the file."""
     data = DataConfig() if data is None else data
+    location = f"simulation ({sim.case.value})"
+    order = resolve_axis_order(
+        tuple(sim.patterns.shape), data.axis_order, None, location=location, path="<simulation>"
+    )
     src = FrameSource(
         format=DataFormat.HDF5,
         path="<simulation>",
-        location=f"simulation ({sim.case.value})",
+        location=location,
         array=sim.patterns,
         dataset_path="/datacube",
+        axis_order=order,
+        detector_transform=data.detector_transform,
         read_positions={
             "/positions_nominal": sim.positions_nominal_A,
             "/positions_true": sim.positions_true_A,

@@ -8,20 +8,44 @@ e.g. ``MQ1,000001,00384,01,0256,0256,U16,   1x1,01,2020-05-18 16:51:49.971626,..
 the header size in bytes (384 for one chip, 768 for a quad), fields 4 and 5 the frame width
 (x, columns) and height (y, rows) in pixels, field 6 the pixel depth (``U08``, ``U16``, ``U32``,
 ``U64``: big-endian unsigned integers; ``R64``: raw chip words). The pixels follow the header
-row by row; the next frame's header follows the pixels. A .mib holds no scan shape:
-``data.scan_shape`` gives it.
+row by row; the next frame's header follows the pixels.
+
+A .mib holds no scan shape. The acquisition header the Merlin software writes beside it (same
+stem, ``.hdr``: a line ``HDR,``, then ``Key:<TAB>value`` lines, then ``End``) does:
+``Frames in Acquisition (Number)`` and ``Frames per Trigger (Number)`` (one trigger per scan
+row: the row length), and ``ScanX`` / ``ScanY`` where newer software writes them; also
+``Counter Depth (number)`` (1, 6, 12 or 24 bits: U08, U08, U16, U32 frames) and
+``Assembly Size (NX1, 2X2)`` (``1x1`` one chip, ``2x2`` a quad), which must agree with the
+frame headers. Given either file, the reader pairs it with the other one; ``data.scan_shape``
+still wins over the .hdr.
 """
 
 import os
-from dataclasses import dataclass
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-from icgd_core.config import DataConfig, DataFormat
+from icgd_core.config import AxisOrder, DataConfig, DataFormat
 from icgd_core.io._source import FrameSource
 from icgd_core.io.errors import DatasetError
+from icgd_core.io.layout import resolve_axis_order
 
-__all__ = ["MIB_MAGIC", "MibHeader", "open_mib", "parse_mib_header"]
+__all__ = [
+    "HDR_MAGIC",
+    "MIB_MAGIC",
+    "MerlinHdr",
+    "MibHeader",
+    "open_mib",
+    "paired_files",
+    "parse_hdr",
+    "parse_mib_header",
+]
+
+HDR_MAGIC = b"HDR"
+_MAX_HDR_BYTES = 1 << 20  # an acquisition header is some 2 kB
+_COUNTER_DEPTHS = {1: "U08", 6: "U08", 12: "U16", 24: "U32"}
 
 MIB_MAGIC = b"MQ1,"
 _DEPTHS = {"U08": ">u1", "U16": ">u2", "U32": ">u4", "U64": ">u8"}
@@ -106,6 +130,161 @@ def parse_mib_header(raw: bytes, *, path: str = "<bytes>", offset: int = 0) -> M
     return MibHeader(header_bytes, chips, width, height, depth, layout)
 
 
+@dataclass(frozen=True)
+class MerlinHdr:
+    """What a Merlin acquisition header (``.hdr``) says."""
+
+    path: str
+    fields: dict[str, str] = field(repr=False)
+    """Every ``key: value`` line, as written."""
+    frames_in_acquisition: int | None
+    frames_per_trigger: int | None
+    counter_depth: int | None
+    assembly_size: str | None
+    """``1x1``, ``2x2``, ``Nx1``... lower-case."""
+    scan_shape: tuple[int, int] | None
+    """``(Ny, Nx)``: ``ScanY``/``ScanX``, else ``(frames / frames per trigger, frames per
+    trigger)`` when that divides; none when the header does not say (one trigger for the
+    whole scan)."""
+
+    @property
+    def depth(self) -> str | None:
+        """The frames' pixel depth the counter depth implies (``U08``, ``U16``, ``U32``)."""
+        return None if self.counter_depth is None else _COUNTER_DEPTHS.get(self.counter_depth)
+
+
+def _field(fields: dict[str, str], *names: str) -> str | None:
+    """The value of the first key that starts with one of ``names`` (case-insensitive)."""
+    for name in names:
+        for key, value in fields.items():
+            if key.lower().startswith(name.lower()):
+                return value
+    return None
+
+
+def parse_hdr(raw: bytes, *, path: str = "<bytes>") -> MerlinHdr:
+    """Parse a Merlin ``.hdr`` acquisition header."""
+    if not raw.startswith(HDR_MAGIC):
+        raise DatasetError(
+            f"'{path}' does not start with 'HDR' (found {raw[:16]!r}): it is not a Merlin "
+            "acquisition header; give the .mib (or its .hdr)",
+            path=path,
+        )
+    fields: dict[str, str] = {}
+    for line in raw.decode("latin-1").splitlines()[1:]:
+        if line.strip() == "End" or line.startswith("End\t"):
+            break
+        key, sep, value = line.partition("\t")
+        if not sep:
+            key, sep, value = line.partition(":")
+        if key.strip():
+            fields[key.strip().rstrip(":").strip()] = value.strip()
+
+    def number(*names: str) -> int | None:
+        text = _field(fields, *names)
+        if text is None:
+            return None
+        m = re.match(r"\s*(-?\d+)", text)
+        if m is None:
+            raise DatasetError(
+                f"'{path}': the .hdr field '{names[0]}' is '{text}', not a number; the header "
+                "is corrupt: re-copy it, or remove it and set data.scan_shape",
+                path=path,
+            )
+        return int(m.group(1))
+
+    total = number("Frames in Acquisition")
+    per_trigger = number("Frames per Trigger")
+    scan_x, scan_y = number("ScanX"), number("ScanY")
+    assembly = _field(fields, "Assembly Size")
+    scan: tuple[int, int] | None = None
+    if scan_x and scan_y and scan_x > 0 and scan_y > 0:
+        scan = (scan_y, scan_x)
+    elif total and per_trigger and 0 < per_trigger < total and total % per_trigger == 0:
+        scan = (total // per_trigger, per_trigger)
+    return MerlinHdr(
+        path=path,
+        fields=fields,
+        frames_in_acquisition=total,
+        frames_per_trigger=per_trigger,
+        counter_depth=number("Counter Depth"),
+        assembly_size=None if assembly is None else assembly.strip().lower(),
+        scan_shape=scan,
+    )
+
+
+def _beside(path: Path, suffix: str) -> Path | None:
+    """The file with ``path``'s stem and ``suffix`` (either case) in the same folder: a regular
+    file, no symlink, so that pairing never reads outside the dataset's folder."""
+    for candidate in (path.with_suffix(suffix.lower()), path.with_suffix(suffix.upper())):
+        if candidate.is_symlink() or not candidate.is_file():
+            continue
+        if candidate.resolve().parent == path.resolve().parent:
+            return candidate
+    return None
+
+
+def paired_files(path: str | Path) -> tuple[Path, Path | None]:
+    """``(mib, hdr)`` for a path to either: the .hdr beside a .mib may be missing (none); a
+    .hdr given alone is refused, naming the .mib it expects."""
+    p = Path(path)
+    if p.suffix.lower() == ".hdr":
+        mib = _beside(p, ".mib")
+        if mib is None:
+            raise DatasetError(
+                f"'{p}' is a Merlin acquisition header; its frames are in "
+                f"'{p.with_suffix('.mib').name}' (same folder, same name), which is not there: "
+                "upload the .mib with it (in the same dataset) or give the .mib's path",
+                path=str(p),
+            )
+        return mib, p
+    return p, _beside(p, ".hdr")
+
+
+def read_hdr(path: Path) -> MerlinHdr:
+    """Parse the .hdr at ``path`` (at most 1 MiB)."""
+    size = path.stat().st_size
+    if size > _MAX_HDR_BYTES:
+        raise DatasetError(
+            f"'{path}': {size} bytes is far more than a Merlin .hdr holds; it is not the "
+            "acquisition header: remove it or give the .mib alone with data.scan_shape",
+            path=str(path),
+        )
+    with open(path, "rb") as fh:
+        return parse_hdr(fh.read(), path=str(path))
+
+
+def _check_hdr(hdr: MerlinHdr, first: MibHeader, n_frames: int, path: str) -> None:
+    """Refuse a .hdr that describes other frames than the .mib holds."""
+    where = f"'{hdr.path}' (beside '{path}')"
+    if hdr.depth is not None and hdr.depth != first.depth:
+        raise DatasetError(
+            f"{where}: Counter Depth {hdr.counter_depth} means {hdr.depth} frames but the .mib "
+            f"holds {first.depth} frames: the two files come from different acquisitions; "
+            "pair the .mib with its own .hdr",
+            path=path,
+        )
+    if hdr.assembly_size is not None:
+        m = re.fullmatch(r"(\d+)x(\d+)", hdr.assembly_size)
+        layout = first.layout.strip().lower()
+        if (m and int(m.group(1)) * int(m.group(2)) != first.chips) or (
+            re.fullmatch(r"\d+x\d+", layout) and layout != hdr.assembly_size
+        ):
+            raise DatasetError(
+                f"{where}: Assembly Size {hdr.assembly_size} but the frame headers declare "
+                f"{first.chips} chips in layout '{layout}': the two files come from different "
+                "acquisitions; pair the .mib with its own .hdr",
+                path=path,
+            )
+    total = hdr.frames_in_acquisition
+    if total is not None and 0 < n_frames < total:
+        raise DatasetError(
+            f"{where}: the acquisition has {total} frames (Frames in Acquisition) but the .mib "
+            f"holds {n_frames}: the .mib is truncated; re-copy it",
+            path=path,
+        )
+
+
 def _head(path: str, offset: int, n: int) -> bytes:
     with open(path, "rb") as fh:
         fh.seek(offset)
@@ -113,8 +292,11 @@ def _head(path: str, offset: int, n: int) -> bytes:
 
 
 def open_mib(path: str, data: DataConfig) -> FrameSource:
-    """Memory-map the frames of a .mib after checking its first and last frame headers."""
-    path = str(path)
+    """Memory-map the frames of a .mib after checking its first and last frame headers; with
+    its .hdr (given, or found beside it) for the scan shape."""
+    mib_path, hdr_path = paired_files(path)
+    hdr = None if hdr_path is None else read_hdr(hdr_path)
+    path = str(mib_path)
     if data.positions_path is not None:
         raise DatasetError(
             f"'{path}': a Merlin .mib holds no positions, so data.positions_path "
@@ -149,6 +331,17 @@ def open_mib(path: str, data: DataConfig) -> FrameSource:
             "height, depth); the file mixes acquisitions or is corrupt",
             path=path,
         )
+    if hdr is not None:
+        _check_hdr(hdr, first, n_frames, path)
+    location = f"Merlin file '{path}'"
+    order = resolve_axis_order(
+        (n_frames, first.height, first.width),
+        data.axis_order,
+        None,
+        location=location,
+        path=path,
+        fixed=AxisOrder.FRAMES_FIRST,
+    )
     rec_dtype = np.dtype(
         [("header", f"S{first.header_bytes}"), ("data", first.dtype, (first.height, first.width))]
     )
@@ -175,13 +368,39 @@ def open_mib(path: str, data: DataConfig) -> FrameSource:
                 )
         return block["data"]
 
+    def describe() -> dict:
+        fields = first_raw.split(b",")
+        header = {
+            "chips": first.chips,
+            "width": first.width,
+            "height": first.height,
+            "depth": first.depth,
+            "layout": first.layout,
+        }
+        for i, key in ((9, "timestamp"), (10, "shutter_time_s")):
+            if len(fields) > i:
+                header[key] = fields[i].decode("ascii", "replace").strip()
+        found: dict = {"detector": f"Merlin ({first.layout} {first.depth})"}
+        if hdr is not None:
+            header["hdr"] = {"path": hdr.path, **hdr.fields}
+            if hdr.counter_depth is not None:
+                found["counter_depth_bits"] = hdr.counter_depth
+            readout = _field(hdr.fields, "Readout System")
+            if readout:
+                found["detector"] = f"{readout} ({first.layout} {first.depth})"
+        return {"metadata": found, "header": header, "layout": None}
+
     return FrameSource(
         format=DataFormat.MIB,
         path=path,
-        location=f"Merlin file '{path}'",
+        location=location,
         array=records,
         shape=(n_frames, first.height, first.width),
         dtype=first.dtype,
         read_frames=read_frames,
         size_bytes=size,
+        axis_order=order,
+        detector_transform=data.detector_transform,
+        declared_scan_shape=None if hdr is None else hdr.scan_shape,
+        describe=describe,
     )

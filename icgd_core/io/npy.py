@@ -8,6 +8,7 @@ import numpy as np
 from icgd_core.config import DataConfig, DataFormat
 from icgd_core.io._source import FrameSource
 from icgd_core.io.errors import DatasetError
+from icgd_core.io.layout import resolve_axis_order
 
 __all__ = ["NPY_MAGIC", "open_npy"]
 
@@ -90,10 +91,14 @@ def open_npy(path: str, data: DataConfig) -> FrameSource:
         array = np.memmap(
             path, dtype=dtype, mode="r", offset=offset, shape=shape, order="F" if fortran else "C"
         )
+    location = f"'{path}'"
+    order = resolve_axis_order(shape, data.axis_order, None, location=location, path=path)
     return FrameSource(
         format=DataFormat.NPY,
         path=path,
-        location=f"'{path}'",
+        location=location,
         array=array,
         size_bytes=size,
+        axis_order=order,
+        detector_transform=data.detector_transform,
     )

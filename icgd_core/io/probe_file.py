@@ -11,7 +11,7 @@ from icgd_core.conventions import REAL
 from icgd_core.io._source import FrameSource, check_positions, scan_shape_suggestions
 from icgd_core.io.errors import DatasetError
 from icgd_core.io.hdf5 import HDF5_SIGNATURE, open_hdf5
-from icgd_core.io.mib import MIB_MAGIC, open_mib
+from icgd_core.io.mib import HDR_MAGIC, MIB_MAGIC, open_mib
 from icgd_core.io.npy import NPY_MAGIC, open_npy
 from icgd_core.io.zarr_store import open_zarr
 
@@ -38,6 +38,7 @@ _SUFFIXES = {
     ".npy": DataFormat.NPY,
     ".zarr": DataFormat.ZARR,
     ".mib": DataFormat.MIB,
+    ".hdr": DataFormat.MIB,
 }
 _ZARR_MARKERS = ("zarr.json", ".zgroup", ".zarray")
 NOMINAL_NAME = "positions_nominal"
@@ -80,6 +81,8 @@ def detect_format(path: str | Path) -> DataFormat:
             return DataFormat.NPY
         if head.startswith(MIB_MAGIC):
             return DataFormat.MIB
+        if head.startswith(HDR_MAGIC) and p.suffix.lower() == ".hdr":
+            return DataFormat.MIB  # a Merlin acquisition header: its .mib is beside it
         offset = 512  # HDF5 allows a user block of 512 · 2^n bytes before the superblock
         while offset + 8 <= size:
             fh.seek(offset)
@@ -206,6 +209,8 @@ def plan_scan(src: FrameSource, data: DataConfig, *, require_scan: bool) -> Scan
         recorded: tuple[int, int] | None = (int(data.scan_shape[0]), int(data.scan_shape[1]))
     elif in_file is not None and off == 0:
         recorded = in_file
+    elif src.declared_scan_shape is not None:  # a Merlin .hdr: leading frames may be skipped
+        recorded = src.declared_scan_shape
     else:
         recorded = None
     if recorded is None:
@@ -312,7 +317,7 @@ class DatasetInfo:
     """``(Ny, Nx)`` that will be loaded (fly-back columns dropped); none when the file does not
     say and ``data.scan_shape`` is not set."""
     detector_shape: tuple[int, int]
-    """``(det_y, det_x)`` as recorded."""
+    """``(det_y, det_x)`` as recorded (after ``data.detector_transform``)."""
     pattern_shape: tuple[int, int]
     """Pattern shape after ``data.detector_crop_px`` and ``data.detector_bin`` (what
     :func:`icgd_core.config.check_geometry` needs)."""
@@ -327,6 +332,10 @@ class DatasetInfo:
     """Memory :func:`icgd_core.io.load_dataset` allocates: float32 patterns after crop, bin
     and fly-back, plus its largest per-block buffers (frames after ``data.frame_offset`` when
     the scan shape is unknown)."""
+    axis_order: str = "frames_first"
+    """The stored array's axis order as read (``data.axis_order``, or what ``auto`` found)."""
+    detector_transform: str = "identity"
+    """``data.detector_transform`` applied to each frame; ``detector_shape`` is after it."""
 
     def as_dict(self) -> dict:
         """JSON-ready dict."""
@@ -369,6 +378,8 @@ def probe_file(path: str | Path, data: DataConfig) -> DatasetInfo:
             true_positions_in_file=has_true,
             size_bytes=src.size_bytes,
             load_bytes=load_bytes(src, plan),
+            axis_order=src.axis_order.value,
+            detector_transform=src.detector_transform.value,
         )
 
 

@@ -15,6 +15,7 @@ import numpy as np
 from zarr.storage import LocalStore
 
 from icgd_core.config import DataConfig, DataFormat
+from icgd_core.io._attrs import ATTR_ALIASES, TEXT_ATTRS
 from icgd_core.io._source import (
     BOMB_MIN_BYTES,
     MAX_COMPRESSION_RATIO,
@@ -23,6 +24,7 @@ from icgd_core.io._source import (
     human_bytes,
 )
 from icgd_core.io.errors import DatasetError
+from icgd_core.io.layout import classify_axis, hint_from_axis_names, resolve_axis_order
 
 __all__ = ["ConfinedStore", "open_zarr"]
 
@@ -239,6 +241,28 @@ def _positions_reader(node, label: str):
     return read
 
 
+def _describe(array, node, hint) -> dict:
+    """Acquisition settings from the array's (and the group's) attributes, same names as HDF5."""
+    found: dict = {}
+    for holder in (node, array):
+        try:
+            attrs = dict(holder.attrs)
+        except Exception:  # unreadable attributes say nothing
+            continue
+        for name, (key, factor) in ATTR_ALIASES.items():
+            value = attrs.get(name)
+            numeric = isinstance(value, int | float) and not isinstance(value, bool)
+            if numeric and math.isfinite(value):
+                found[key] = float(value) * factor
+        for name, key in TEXT_ATTRS.items():
+            if isinstance(attrs.get(name), str):
+                found[key] = attrs[name]
+    layout = None
+    if hint is not None:
+        layout = {"order": None if hint.order is None else hint.order.value, "source": hint.source}
+    return {"metadata": found, "header": {}, "layout": layout}
+
+
 def open_zarr(path: str, data: DataConfig) -> FrameSource:
     """The array of a zarr store, or the one at ``data.dataset_path`` in a zarr group."""
     import zarr
@@ -275,6 +299,16 @@ def open_zarr(path: str, data: DataConfig) -> FrameSource:
     else:
         array = node
         location = f"zarr array '{path}'"
+    shape = tuple(int(n) for n in array.shape)
+    names = getattr(array.metadata, "dimension_names", None) or ()
+    hint = None
+    if len(names) == len(shape):
+        hint = hint_from_axis_names(
+            shape, [classify_axis(n) for n in names], "zarr dimension_names"
+        )
+    order = resolve_axis_order(
+        shape, data.axis_order, hint, location=location, path=path, dataset=dataset_path
+    )
     source = FrameSource(
         format=DataFormat.ZARR,
         path=path,
@@ -282,6 +316,9 @@ def open_zarr(path: str, data: DataConfig) -> FrameSource:
         array=array,
         dataset_path=dataset_path,
         read_positions=read_positions,
+        axis_order=order,
+        detector_transform=data.detector_transform,
+        describe=lambda: _describe(array, node, hint),
     )
     _check_storage(store, array, location, dataset_path)
     return source

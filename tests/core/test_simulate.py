@@ -376,6 +376,24 @@ def test_cli_writes_sharp_oversampled_data(tmp_path):
         assert json.loads(f.attrs["crystal_json"])["column_sigma_A"] == 0.15
 
 
+def test_cli_writes_defocused_data(tmp_path, capsys):
+    out = tmp_path / "df.h5"
+    args = ["simulate", "--case", "none", "--out", str(out), "--scan", "3", "--defocus", "150"]
+    assert main(args) == 0
+    assert "150 Å defocus" in capsys.readouterr().out
+    expected = simulate(
+        ErrorCase.NONE, SimulationParams(scan_shape=(3, 3), defocus_A=150.0),
+        np.random.default_rng(0),
+    )
+    ds = load_dataset(out, DataConfig(), expected.params.experiment())
+    np.testing.assert_array_equal(
+        np.fft.fftshift(ds.patterns, axes=(1, 2)), expected.patterns.reshape(9, 64, 64)
+    )
+    with h5py.File(out) as f:
+        assert f.attrs["defocus_A"] == 150.0
+        assert f.attrs["C10_A"] == -150.0
+
+
 def test_cli_rejects_bad_arguments(tmp_path):
     with pytest.raises(SystemExit) as exc:
         main(["simulate", "--case", "wobble", "--out", str(tmp_path / "x.h5")])
