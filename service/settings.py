@@ -49,6 +49,12 @@ class Settings(BaseSettings):
     """Allow requests without a token while no token exists and the bind is loopback."""
     open_user: str = Field("local", min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.@-]+$")
     """Owner of everything created in open mode."""
+    ui_session_s: Annotated[float, Field(gt=0, le=30 * 24 * 3600)] = 12 * 3600.0
+    """Lifetime of a browser sign-in to the job pages (``/ui/login``); never beyond the
+    expiry of the API token it was made from."""
+    ui_session_key_file: Path | None = None
+    """Secret (mode 0600) that signs browser sessions; none = ``<storage_dir>/ui-session.key``,
+    generated at first use. Replacing it ends every browser session."""
     events_poll_s: Annotated[float, Field(gt=0, le=60)] = 0.5
     """How often the event stream of a job looks at the job store."""
     events_keepalive_s: Annotated[float, Field(gt=0, le=300)] = 15.0

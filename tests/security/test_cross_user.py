@@ -67,6 +67,9 @@ PUBLIC: dict[tuple[str, str], str] = {
     ("OPTIONS", "/v1/uploads"): "tus discovery: the protocol's OPTIONS carries no credentials",
     ("OPTIONS", "/v1/uploads/{upload_id}"): "tus discovery; the same headers for any id",
     ("GET", "/ui"): "a redirect to /ui/jobs, which asks for a token",
+    ("GET", "/ui/login"): "the sign-in form; shows nothing of anyone's",
+    ("POST", "/ui/login"): "exchanges an API token for a session cookie (same-origin only)",
+    ("POST", "/ui/logout"): "ends the caller's own session (same-origin, CSRF token)",
     ("GET", "/ui/static/{name}"): "the pages' stylesheet and script",
 }
 

@@ -1,6 +1,8 @@
 // Live updates for the icgd job pages. No build step, no dependencies.
-// The job page follows /v1/jobs/{id}/events (EventSource) and falls back to polling the
-// status document; the job list polls the status of each unfinished job.
+// The job page follows /ui/jobs/{id}/events (EventSource) and falls back to polling
+// /ui/jobs/{id}/status; the job list polls the status of each unfinished job. These /ui
+// routes take the browser's session cookie (the /v1 API takes bearer tokens only); when the
+// session ends (signed out elsewhere, token revoked), the page goes to the sign-in form.
 "use strict";
 
 (function () {
@@ -64,12 +66,25 @@
     setText(field(root, "percent"), Math.round(100 * p) + " %");
   }
 
+  function jobUrl(id, rest) {
+    return "/ui/jobs/" + encodeURIComponent(id) + rest;
+  }
+
+  function signInAgain() {
+    const here = window.location.pathname + window.location.search;
+    window.location.assign("/ui/login?next=" + encodeURIComponent(here));
+  }
+
   async function getStatus(id) {
-    const response = await fetch("/v1/jobs/" + encodeURIComponent(id), {
+    const response = await fetch(jobUrl(id, "/status"), {
       headers: { Accept: "application/json" },
       cache: "no-store",
       credentials: "same-origin",
     });
+    if (response.status === 401) {
+      signInAgain();
+      throw new Error("signed out");
+    }
     if (!response.ok) throw new Error("status " + response.status);
     return response.json();
   }
@@ -136,8 +151,7 @@
     for (const figure of box.querySelectorAll("figure[data-preview]")) {
       const img = figure.querySelector("img");
       const link = figure.querySelector("a");
-      const src =
-        "/v1/jobs/" + encodeURIComponent(id) + "/previews/" + figure.dataset.preview + ".png";
+      const src = jobUrl(id, "/previews/" + figure.dataset.preview + ".png");
       const probe = new Image();
       probe.onload = function () {
         img.src = probe.src;
@@ -211,7 +225,7 @@
       return;
     }
     let failures = 0;
-    const source = new EventSource("/v1/jobs/" + encodeURIComponent(id) + "/events");
+    const source = new EventSource(jobUrl(id, "/events"));
     const onEvent = function (event) {
       failures = 0;
       let doc;
@@ -240,23 +254,19 @@
     };
   }
 
+  // The cancel button is a plain form (POST with the session's CSRF token, answered by a
+  // redirect back to this page); the script only asks for confirmation first.
   function setupCancel(root, id) {
-    const button = root.querySelector('[data-action="cancel"]');
-    if (!button) return;
-    button.addEventListener("click", async function () {
-      if (!window.confirm("Cancel job " + id + "? Partial results are kept.")) return;
-      button.disabled = true;
-      try {
-        const response = await fetch("/v1/jobs/" + encodeURIComponent(id) + "/cancel", {
-          method: "POST",
-          credentials: "same-origin",
-        });
-        if (!response.ok) throw new Error("status " + response.status);
-        setText(field(root, "message"), "Cancellation requested…");
-      } catch (err) {
-        button.disabled = false;
-        setText(field(root, "message"), "Could not cancel: " + err.message);
+    const form = root.querySelector('form[data-action="cancel"]');
+    if (!form) return;
+    form.addEventListener("submit", function (event) {
+      if (!window.confirm("Cancel job " + id + "? Partial results are kept.")) {
+        event.preventDefault();
+        return;
       }
+      setText(field(root, "message"), "Cancellation requested…");
+      const button = form.querySelector("button");
+      if (button) window.setTimeout(function () { button.disabled = true; }, 0);
     });
   }
 
