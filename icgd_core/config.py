@@ -318,6 +318,11 @@ class PositionsConfig(_Strict):
     stage2_remainder: Stage2Remainder = Stage2Remainder.APPLY
     """``apply``: the unclaimed (high-frequency) part of the GD shifts moves positions in stage 2
     too; ``discard``: only the constrained components do (the paper)."""
+    noise_prior: bool = True
+    """iCGD on counted data (``poisson`` noise model): move the part of the shifts that no
+    constraint claims (the scan jitter) to its MAP estimate instead of its noisy per-position
+    fit, with the jitter spread and the noise (Cramér–Rao bound from EQ5's Σ|g|²) estimated from
+    the data (:mod:`icgd_core.constraints.noise`). No effect on noise-free data or in ``gd``."""
 
 
 class ScheduleConfig(_Strict):

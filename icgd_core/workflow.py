@@ -6,8 +6,10 @@ object deformed by the affine + LPF part; the unclaimed rest moves positions as 
 ``positions.stage2_remainder`` is ``discard``. Stage 3, ``[B, C)``: ePIE + plain GD; at C the HPF
 constraint acts on ``D = positions_C − positions_B``. Stage 4: restore the state saved at B, move
 positions by the HPF shifts (plus D's frequencies below k_l when ``hpf.low_frequencies`` is
-``stage3``), refine object and probe for ``final`` iterations. Modes ``gd`` (stages 2–3 plain
-GD, no restore) and ``none`` (positions fixed) run the same schedule for comparison.
+``stage3``; on counted data with ``positions.noise_prior``, the part no constraint claims shrunk
+to its empirical-Bayes estimate), refine object and probe for ``final`` iterations. Modes
+``gd`` (stages 2–3 plain GD, no restore) and ``none`` (positions fixed) run the same schedule
+for comparison.
 
 The workflow reports through one callback and never prints; all state lives in a
 :class:`~icgd_core.checkpoint.Checkpoint`, so a run can stop and resume anywhere.
@@ -30,6 +32,7 @@ from icgd_core.checkpoint import Checkpoint
 from icgd_core.config import (
     LowFrequencySource,
     Mode,
+    NoiseModel,
     ReconstructionConfig,
     Stage2Remainder,
     check_geometry,
@@ -38,8 +41,11 @@ from icgd_core.constraints import (
     affine_component,
     affine_field,
     bragg_cutoff_invA,
+    cramer_rao_A2,
     deform_object,
     hpf_component,
+    jitter_prior,
+    jitter_weights,
     line_component,
     lpf_component,
 )
@@ -180,6 +186,50 @@ class _Run:
         self.timings = dict(checkpoint.timings_s)
 
     # -- the stages' position updates -------------------------------------------------------
+    def _pieces(self, stage_iteration: int) -> int:
+        """Line pieces per row at this stage-2 iteration."""
+        line = self.config.line
+        pieces = 1 + max(0, stage_iteration) // line.pieces_every
+        return min(pieces, line.max_pieces or max(1, self.scan_shape[1] // 2))
+
+    def _unclaimed(self, field_A: np.ndarray, positions_A: np.ndarray, pieces: int) -> np.ndarray:
+        """What of a shift field ``(N, 2)`` no enabled constraint class (unweighted) explains."""
+        cfg = self.config
+        residual = field_A
+        if cfg.affine.enabled:
+            centre = positions_A.mean(axis=0)
+            fit = affine_component(residual, positions_A, centre, 1.0)
+            residual = residual - affine_field(positions_A, centre, fit.matrix)
+        if cfg.line.enabled:
+            residual = residual - line_component(residual, self.scan_shape, pieces, 1.0)
+        if cfg.lpf.enabled:
+            residual = residual - lpf_component(
+                residual, self.scan_shape, cfg.experiment.scan_step_A, self._k_cut()
+            )
+        return residual
+
+    def _noise_aware(self) -> bool:
+        """Whether the jitter is shrunk at C (``positions.noise_prior``, ``icgd``, counted data)."""
+        cfg = self.config
+        return (cfg.positions.noise_prior and cfg.mode is Mode.ICGD
+                and self.plan.noise_model is NoiseModel.POISSON)
+
+    def _jitter_shrinkage(self, target_A: np.ndarray) -> np.ndarray:
+        """At C (``positions.noise_prior``): the change that moves the unclaimed part ``e`` of
+        the restart positions ``target_A`` to its empirical-Bayes estimate ``w e``,
+        ``w = s² / (s² + κ v)`` (:mod:`icgd_core.constraints.noise`); ``v`` from EQ5's Σ|g|²
+        at the positions and object of C."""
+        probe = epie_iteration(
+            self.plan, self.state, rng=np.random.default_rng(0), update_object=False,
+            update_probe=False, position_step=self.config.positions,
+        )
+        s = self.config.schedule
+        reference = self.checkpoint.positions_calibrated_A
+        deviation = self._unclaimed(target_A - reference, reference, self._pieces(s.B - s.A - 1))
+        bound = cramer_rao_A2(probe.gd_denominator, float(self.state.pixel_size_A))
+        weight = jitter_weights(jitter_prior(deviation, bound), bound)
+        return -(1.0 - weight) * deviation
+
     def _constrained_update(self, d: np.ndarray, stage_iteration: int) -> np.ndarray:
         """Stage 2 (``icgd``): split the raw GD shifts into the constrained classes."""
         cfg = self.config
@@ -198,9 +248,7 @@ class _Run:
             left += max(0.0, 1.0 - cfg.affine.weight) * unweighted
             residual = residual - unweighted
         if cfg.line.enabled:
-            pieces = 1 + stage_iteration // cfg.line.pieces_every
-            max_pieces = cfg.line.max_pieces or max(1, self.scan_shape[1] // 2)
-            pieces = min(pieces, max_pieces)
+            pieces = self._pieces(stage_iteration)
             unweighted = line_component(residual, self.scan_shape, pieces, 1.0)
             d_line = cfg.line.weight * unweighted
             left += max(0.0, 1.0 - cfg.line.weight) * unweighted
@@ -260,6 +308,11 @@ class _Run:
             d_hpf = d_hpf + d_low
         elif source is not LowFrequencySource.STAGE2:
             raise ValueError(f"unknown hpf.low_frequencies {source!r}")
+        target = saved["positions_A"] + d_hpf
+        if self._noise_aware():
+            shrinkage = self._jitter_shrinkage(target)
+            self.shifts["unconstrained"] += shrinkage
+            target = target + shrinkage
         before = self.state.positions_A
         self.state = ensure_margin(
             dataclasses.replace(
@@ -267,7 +320,7 @@ class _Run:
                 object=saved["object"].copy(),
                 probe=saved["probe"].copy(),
                 object_origin_A=saved["object_origin_A"],
-                positions_A=saved["positions_A"] + d_hpf,
+                positions_A=target,
             ),
             _MARGIN_PX,
         )

@@ -12,6 +12,7 @@ from .deform import Boundary, deform_object, displacement_field_A
 from .hpf import HpfMaps, HpfMethod, hpf_component, hpf_maps
 from .line import line_component, piece_bounds
 from .lpf import lpf_component, lpf_maps
+from .noise import JitterPrior, cramer_rao_A2, jitter_prior, jitter_weights
 
 __all__ = [
     "AffineComponent",
@@ -19,13 +20,17 @@ __all__ = [
     "BraggCutoff",
     "HpfMaps",
     "HpfMethod",
+    "JitterPrior",
     "affine_component",
     "affine_field",
     "bragg_cutoff_invA",
+    "cramer_rao_A2",
     "deform_object",
     "displacement_field_A",
     "hpf_component",
     "hpf_maps",
+    "jitter_prior",
+    "jitter_weights",
     "line_component",
     "lpf_component",
     "lpf_maps",

@@ -74,11 +74,16 @@ def _resolve_noise_model(model: NoiseModel, counted: bool) -> NoiseModel:
 
 @dataclass(frozen=True)
 class IterationResult:
-    """One ePIE pass: the new state, the error metric and the raw GD shifts ``(N, 2)`` in Å."""
+    """One ePIE pass: the new state, the error metric and the raw GD shifts ``(N, 2)`` in Å.
+
+    ``gd_denominator``: with the shifts, EQ5's ``Σ|g|²`` ``(N, 2)`` (y, x) per position in the
+    data's intensity units per object pixel² (the local position information).
+    """
 
     state: EngineState
     error: float
     shifts_A: np.ndarray | None
+    gd_denominator: np.ndarray | None = None
 
 
 class EpiePlan:
@@ -329,7 +334,8 @@ def epie_iteration(
     if position_step is not None:
         shifts = gd_step(num, den, position_step) * state.pixel_size_A
     return IterationResult(
-        state=new_state, error=residual_sum / plan.total_intensity, shifts_A=shifts
+        state=new_state, error=residual_sum / plan.total_intensity, shifts_A=shifts,
+        gd_denominator=den if position_step is not None else None,
     )
 
 

@@ -1,0 +1,88 @@
+"""Noise-aware position estimation (issue #11 item 2): the jitter's empirical-Bayes shrinkage.
+
+At finite dose plain GD fits the noise in the part of the shifts no constraint claims (the scan
+jitter). Measured on the simulation below (20×20 raster at 0.3 Å, 48-px detector, the
+simulator's smooth columns, 0.1 Å jitter per axis = 0.137 Å RMS, 1e5 e/Å² = 9000 electrons
+per position, schedule A 20 / B 100 / C 130 / final 10, seed 7): conventional GD ends at
+0.103 Å, iCGD without the prior at 0.105 Å, iCGD with ``positions.noise_prior`` (the default)
+at 0.083 Å; the Cramér–Rao bound of one position with the true object and probe is 0.066 Å.
+The bound 0.095 Å sits between the two with ≥ 0.01 Å margin each side.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from icgd_core.config import ReconstructionConfig
+from icgd_core.constraints import cramer_rao_A2, jitter_prior
+from icgd_core.io import dataset_from_simulation
+from icgd_core.simulate import ErrorCase
+from icgd_core.workflow import reconstruct
+
+SCHEDULE = {"A": 20, "B": 100, "C": 130, "final": 10}
+BOUND_A = 0.095
+
+
+def rms_error_A(positions_A, truth_A) -> float:
+    error = positions_A - truth_A
+    error = error - error.mean(axis=0)
+    return float(np.sqrt(np.mean(np.sum(error**2, axis=1))))
+
+
+def _config(sim, **positions) -> ReconstructionConfig:
+    base = json.loads(sim.to_config().model_dump_json())
+    base.update(schedule=SCHEDULE, calibration={"enabled": False}, mode="icgd")
+    base["line"]["pieces_every"] = 20
+    base["positions"].update(positions)
+    return ReconstructionConfig.model_validate(base)
+
+
+def test_jitter_prior_recovers_spread_and_noise_factor():
+    rng = np.random.default_rng(3)
+    n = 4000
+    bound = rng.uniform(0.2, 3.0, (n, 2)) * 0.03**2  # Å², ~10× spread like Σ|g|²'s
+    s = np.array([0.1, 0.07])
+    estimate = rng.normal(0, s, (n, 2)) + rng.normal(0, np.sqrt(2.5 * bound))
+    prior = jitter_prior(estimate, bound)
+    assert prior.information_factor == pytest.approx(2.5, rel=0.25)
+    np.testing.assert_allclose(np.sqrt(prior.variance_A2), s, rtol=0.1)
+
+
+def test_jitter_prior_without_jitter_shrinks_everything():
+    rng = np.random.default_rng(4)
+    bound = rng.uniform(0.2, 3.0, (2000, 2)) * 0.05**2
+    prior = jitter_prior(rng.normal(0, np.sqrt(bound)), bound)
+    assert np.all(prior.variance_A2 < 0.1 * np.mean(bound))
+
+
+def test_cramer_rao_is_infinite_without_information():
+    v = cramer_rao_A2(np.array([[2.0, 0.0]]), 0.5)
+    assert v[0, 0] == pytest.approx(0.25 / 4)
+    assert np.isinf(v[0, 1])
+
+
+def test_noise_free_data_are_unaffected(make_simulation):
+    sim = make_simulation(ErrorCase.NOISE, scan_shape=(12, 12))
+    dataset = dataset_from_simulation(sim)
+    short = {"A": 3, "B": 8, "C": 11, "final": 2}
+    results = [
+        reconstruct(dataset, _config(sim, noise_prior=flag).model_copy(
+            update={"schedule": _config(sim).schedule.model_validate(short)}
+        ))
+        for flag in (True, False)
+    ]
+    np.testing.assert_array_equal(results[0].positions_final_A, results[1].positions_final_A)
+
+
+def test_icgd_beats_its_noise_blind_self_at_9000_electrons(make_simulation):
+    """Default config on the dose-limited simulation of the module docstring: ≤ 0.095 Å
+    (measured 0.083 Å; without the prior 0.105 Å, which the bound rejects)."""
+    sim = make_simulation(ErrorCase.NOISE, scan_shape=(20, 20), detector_px=48, dose=1e5,
+                          seed=7)
+    dataset = dataset_from_simulation(sim)
+    truth = dataset.positions_true_A
+    result = reconstruct(dataset, _config(sim))
+    residual = rms_error_A(result.positions_final_A, truth)
+    assert residual <= BOUND_A, residual
+    assert residual < 0.8 * rms_error_A(dataset.positions_nominal_A, truth), residual
