@@ -318,6 +318,12 @@ class PositionsConfig(_Strict):
     stage2_remainder: Stage2Remainder = Stage2Remainder.APPLY
     """``apply``: the unclaimed (high-frequency) part of the GD shifts moves positions in stage 2
     too; ``discard``: only the constrained components do (the paper)."""
+    min_counts_per_position: Annotated[float, Field(ge=0, le=1e12)] = 3000.0
+    """On counted data, the fewest electrons per pattern (mean) for which the positions are
+    refined; below it the run is refused with the reason (set ``mode = none``, or 0 here to
+    refine anyway). Measured on MoS2 scans (20×20, default config): at ~900 e/pattern (1e4
+    e/Å² at 0.3 Å steps) GD and iCGD both end farther from the truth than the nominal raster
+    (jitter 0.137 → 0.32 / 0.73 Å; mixture 0.270 → 0.35 / 0.57 Å), at ~9000 they improve it."""
     noise_prior: bool = True
     """iCGD on counted data (``poisson`` noise model): move the part of the shifts that no
     constraint claims (the scan jitter) to its MAP estimate instead of its noisy per-position

@@ -30,6 +30,7 @@ from icgd_core.calibration import (
 )
 from icgd_core.checkpoint import Checkpoint
 from icgd_core.config import (
+    ConfigError,
     LowFrequencySource,
     Mode,
     NoiseModel,
@@ -417,6 +418,23 @@ class _Run:
         )
 
 
+def _check_counts(patterns: np.ndarray, config: ReconstructionConfig, model: NoiseModel) -> None:
+    """Refuse to refine positions from counted patterns too dark to say where they are
+    (``positions.min_counts_per_position``): the updates would fit the noise."""
+    floor = config.positions.min_counts_per_position
+    if config.mode is Mode.NONE or floor == 0 or model is not NoiseModel.POISSON:
+        return  # intensities of uncounted data have no absolute scale to compare
+    mean = float(patterns.sum(axis=(-2, -1), dtype=np.float64).mean())
+    if mean < floor:
+        raise ConfigError(
+            f"mode: the patterns hold {mean:.0f} electrons on average, fewer than the "
+            f"{floor:g} (positions.min_counts_per_position) at which refined positions get "
+            "closer to the truth than the nominal raster; at this dose the position updates "
+            "fit the noise. Reconstruct with mode = none (positions fixed), or set "
+            "positions.min_counts_per_position = 0 to refine them anyway"
+        )
+
+
 def reconstruct(
     dataset: Dataset,
     config: ReconstructionConfig,
@@ -444,6 +462,7 @@ def reconstruct(
         if checkpoint.patterns_transposed:
             patterns = np.swapaxes(patterns, -1, -2)
     plan = EpiePlan(patterns, config.engine)
+    _check_counts(patterns, config, plan.noise_model)
     run = _Run(checkpoint, config, plan, tuple(dataset.scan_shape))
     stages = stage_plan(config)
     total = _total(config)
