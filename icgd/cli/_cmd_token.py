@@ -73,8 +73,9 @@ def register(subparsers) -> None:
     revoke.set_defaults(run=_revoke)
 
 
-def _open(args: argparse.Namespace, command: str):
-    """The job store the arguments name, or None after printing why not."""
+def _in_store(args: argparse.Namespace, command: str, work, errors: tuple[type, ...]):
+    """``work(store)`` inside the job store the arguments name; None (a usage error) once a
+    message on stderr says why it could not run: no store named, or ``errors`` raised."""
     from icgd.cli._cmd_serve import store_url_for
     from worker.store import StoreError, open_store
 
@@ -82,8 +83,14 @@ def _open(args: argparse.Namespace, command: str):
         print(f"icgd token {command}: give --db URL or --storage DIR", file=sys.stderr)
         return None
     try:
-        return open_store(store_url_for(args.storage, args.db))
+        store = open_store(store_url_for(args.storage, args.db))
     except (StoreError, ValueError) as exc:
+        print(f"icgd token {command}: {exc}", file=sys.stderr)
+        return None
+    try:
+        with store:
+            return work(store)
+    except errors as exc:
         print(f"icgd token {command}: {exc}", file=sys.stderr)
         return None
 
@@ -104,16 +111,15 @@ def _create(args: argparse.Namespace) -> int:
     if days is not None and not (math.isfinite(days) and days > 0):
         print(f"--expires-in: {days!r} must be a positive number of days", file=sys.stderr)
         return EXIT_USAGE
-    store = _open(args, "create")
-    if store is None:
+
+    def create(store):
+        token = store.create_token(user, None if days is None else days * _DAY_S)
+        return token, next(t for t in store.list_tokens(user) if t.id == store.token_id(token))
+
+    created = _in_store(args, "create", create, (StoreError, ValueError))
+    if created is None:
         return EXIT_USAGE
-    try:
-        with store:
-            token = store.create_token(user, None if days is None else days * _DAY_S)
-            info = next(t for t in store.list_tokens(user) if t.id == store.token_id(token))
-    except (StoreError, ValueError) as exc:
-        print(f"icgd token create: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+    token, info = created
     sys.stdout.write(token + "\n")
     expiry = f"expires {_when(info.expires)}" if info.expires else "never expires"
     print(
@@ -127,14 +133,8 @@ def _list(args: argparse.Namespace) -> int:
     from icgd.cli import EXIT_USAGE
     from worker.store import StoreError, TokenStatus
 
-    store = _open(args, "list")
-    if store is None:
-        return EXIT_USAGE
-    try:
-        with store:
-            tokens = store.list_tokens(args.user)
-    except StoreError as exc:
-        print(f"icgd token list: {exc}", file=sys.stderr)
+    tokens = _in_store(args, "list", lambda store: store.list_tokens(args.user), (StoreError,))
+    if tokens is None:
         return EXIT_USAGE
     rows = [("ID", "USER", "CREATED", "EXPIRES", "LAST USED", "STATUS")]
     for t in tokens:
@@ -154,16 +154,15 @@ def _revoke(args: argparse.Namespace) -> int:
     from icgd.cli import EXIT_USAGE
     from worker.store import StoreError
 
-    store = _open(args, "revoke")
-    if store is None:
+    def revoke(store):
+        before = {t.id: t for t in store.list_tokens()}.get(args.id.strip())
+        return before, store.revoke_token(args.id.strip())
+
+    # NotFound is a StoreError: its message names the fix
+    revoked = _in_store(args, "revoke", revoke, (StoreError, ValueError))
+    if revoked is None:
         return EXIT_USAGE
-    try:
-        with store:
-            before = {t.id: t for t in store.list_tokens()}.get(args.id.strip())
-            info = store.revoke_token(args.id.strip())
-    except (StoreError, ValueError) as exc:  # NotFound included: its message names the fix
-        print(f"icgd token revoke: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+    before, info = revoked
     if before is not None and before.revoked is not None:
         print(f"token {info.id} of {info.user!r} was already revoked on {_when(info.revoked)}")
     else:

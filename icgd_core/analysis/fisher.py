@@ -182,6 +182,25 @@ def counts_and_derivatives(
 
 def _evaluate(object_, probe, positions_A, object_origin_A, pixel_size_A, *, dose_scale,
               detector_px, derivatives):
+    n, k, pixel, scale, parts = _detector_waves(
+        object_, probe, positions_A, object_origin_A, pixel_size_A, dose_scale=dose_scale,
+        detector_px=detector_px, derivatives=derivatives)
+    counts = np.empty((n, k, k))
+    slopes = np.empty((n, 2, k, k)) if derivatives else None
+    for part, wave, dwave in parts:
+        counts[part] = scale * (wave.real**2 + wave.imag**2)
+        if derivatives:
+            slopes[part] = (2.0 * scale / pixel) * np.real(np.conj(wave[:, None]) * dwave)
+    return counts, slopes
+
+
+def _detector_waves(object_, probe, positions_A, object_origin_A, pixel_size_A, *, dose_scale,
+                    detector_px, derivatives):
+    """The checked arguments and the waves on the detector's frequencies, a chunk at a time.
+
+    ``(n, K, pixel, dose_scale, parts)``: every argument is checked before this returns;
+    ``parts`` yields ``(slice of positions, Ψ (m, K, K), ∂Ψ/∂f (m, 2, K, K) or None)``.
+    """
     obj, p, positions, starts, fractions, pixel = _checked(
         object_, probe, positions_A, object_origin_A, pixel_size_A)
     scale = _checked_scale(dose_scale)
@@ -191,17 +210,15 @@ def _evaluate(object_, probe, positions_A, object_origin_A, pixel_size_A, *, dos
     n = positions.shape[0]
     obj = obj.astype(np.complex128, copy=False)
     probe_hat = scipy.fft.fft2(p.astype(np.complex128), norm="ortho")
-    counts = np.empty((n, k, k))
-    slopes = np.empty((n, 2, k, k)) if derivatives else None
-    for part in _chunks(n, kw):
-        wave, dwave = _waves(obj, probe_hat, starts[part], fractions[part],
-                             derivatives=derivatives)
-        wave = _restrict(wave, index)
-        counts[part] = scale * (wave.real**2 + wave.imag**2)
-        if derivatives:
-            dwave = _restrict(dwave, index)
-            slopes[part] = (2.0 * scale / pixel) * np.real(np.conj(wave[:, None]) * dwave)
-    return counts, slopes
+
+    def parts():
+        for part in _chunks(n, kw):
+            wave, dwave = _waves(obj, probe_hat, starts[part], fractions[part],
+                                 derivatives=derivatives)
+            yield part, _restrict(wave, index), (
+                None if dwave is None else _restrict(dwave, index))
+
+    return n, k, pixel, scale, parts()
 
 
 def _checked_scale(value: float) -> float:
@@ -225,18 +242,11 @@ def position_fisher(
 
     Arguments as :func:`expected_counts`; it scales linearly with ``dose_scale``.
     """
-    obj, p, positions, starts, fractions, pixel = _checked(
-        object_, probe, positions_A, object_origin_A, pixel_size_A)
-    scale = _checked_scale(dose_scale)
-    kw = p.shape[0]
-    index = _detector_index(kw, detector_px)
-    obj = obj.astype(np.complex128, copy=False)
-    probe_hat = scipy.fft.fft2(p.astype(np.complex128), norm="ortho")
-    fisher = np.empty((positions.shape[0], 2, 2))
-    for part in _chunks(positions.shape[0], kw):
-        wave, dwave = _waves(obj, probe_hat, starts[part], fractions[part], derivatives=True)
-        wave = _restrict(wave, index)
-        dwave = _restrict(dwave, index)
+    n, _, pixel, scale, parts = _detector_waves(
+        object_, probe, positions_A, object_origin_A, pixel_size_A, dose_scale=dose_scale,
+        detector_px=detector_px, derivatives=True)
+    fisher = np.empty((n, 2, 2))
+    for part, wave, dwave in parts:
         modulus = np.abs(wave)
         # g = Re(conj Ψ ∂Ψ) / |Ψ| = ∂|Ψ|: bounded by |∂Ψ|, zero where Ψ vanishes exactly.
         g = np.divide(np.real(np.conj(wave[:, None]) * dwave), modulus[:, None],
@@ -268,7 +278,10 @@ def position_crb(fisher: np.ndarray) -> np.ndarray:
 
 def rms_position_bound_A(fisher: np.ndarray) -> float:
     """``sqrt(mean_i trace F_i⁻¹)``: the bound on the RMS position error, Å."""
-    crb = position_crb(fisher)
+    return _rms_bound(position_crb(fisher))
+
+
+def _rms_bound(crb: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(crb, axis=1))))
 
 
@@ -404,6 +417,6 @@ def scan_bound(
     return ScanBound(
         fisher=fisher,
         crb_A2=crb,
-        rms_A=float(np.sqrt(np.mean(np.sum(crb, axis=1)))),
+        rms_A=_rms_bound(crb),
         affine=affine_bound(fisher, nominal_A, matrix=matrix),
     )

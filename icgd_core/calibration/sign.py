@@ -194,53 +194,44 @@ def epie_sign_trial(
     return SignTrial((errors[0], errors[1]), (skews[0], skews[1]), iterations, len(index))
 
 
+def _undetermined(why: str, icom_skewness: float, trial: SignTrial | None) -> SignEvidence:
+    return SignEvidence(
+        0, "undetermined", f"the 180° sign is undetermined: {why}", icom_skewness, trial
+    )
+
+
 def resolve_sign(icom_skewness: float, trial: SignTrial | None) -> SignEvidence:
     """The sign by the rules of the module docstring."""
     if trial is None:
         if abs(icom_skewness) >= MIN_ICOM_SKEWNESS:
             sign = 1 if icom_skewness > 0 else -1
             return SignEvidence(sign, "icom_skewness", "", icom_skewness, None)
-        return SignEvidence(
-            0,
-            "undetermined",
-            f"the 180° sign is undetermined: iCoM skewness {icom_skewness:.2f} is below "
-            f"{MIN_ICOM_SKEWNESS} (defocused or low-contrast data; give the experiment so "
-            "that the ePIE trial can decide)",
+        return _undetermined(
+            f"iCoM skewness {icom_skewness:.2f} is below {MIN_ICOM_SKEWNESS} (defocused or "
+            "low-contrast data; give the experiment so that the ePIE trial can decide)",
             icom_skewness,
             None,
         )
     e_plus, e_minus = trial.errors
     s_plus, s_minus = trial.phase_skewness
     if not (math.isfinite(e_plus) and math.isfinite(e_minus)):
-        return SignEvidence(
-            0,
-            "undetermined",
-            "the 180° sign is undetermined: the ePIE trial did not converge",
-            icom_skewness,
-            trial,
-        )
+        return _undetermined("the ePIE trial did not converge", icom_skewness, trial)
     ratio = max(e_plus, e_minus) / max(min(e_plus, e_minus), 1e-300)
     if ratio >= MIN_FIT_RATIO:
         sign, skew = (1, s_plus) if e_plus < e_minus else (-1, s_minus)
         if skew >= MIN_PHASE_SKEWNESS:
             return SignEvidence(sign, "epie_fit", "", icom_skewness, trial)
-        return SignEvidence(
-            0,
-            "undetermined",
-            f"the 180° sign is undetermined: the ePIE fit prefers sign {sign:+d} (error ratio "
-            f"{ratio:.2f}) but its phase skewness {skew:.2f} is not positive; check the sign "
-            "of experiment.defocus_A",
+        return _undetermined(
+            f"the ePIE fit prefers sign {sign:+d} (error ratio {ratio:.2f}) but its phase "
+            f"skewness {skew:.2f} is not positive; check the sign of experiment.defocus_A",
             icom_skewness,
             trial,
         )
     if s_plus * s_minus < 0 and min(abs(s_plus), abs(s_minus)) >= MIN_PHASE_SKEWNESS:
         return SignEvidence(1 if s_plus > 0 else -1, "phase_positivity", "", icom_skewness, trial)
-    return SignEvidence(
-        0,
-        "undetermined",
-        f"the 180° sign is undetermined: the ePIE fits of both signs are alike (error ratio "
-        f"{ratio:.2f} < {MIN_FIT_RATIO}) and their phase skewnesses ({s_plus:.2f}, "
-        f"{s_minus:.2f}) are not clearly opposite",
+    return _undetermined(
+        f"the ePIE fits of both signs are alike (error ratio {ratio:.2f} < {MIN_FIT_RATIO}) and "
+        f"their phase skewnesses ({s_plus:.2f}, {s_minus:.2f}) are not clearly opposite",
         icom_skewness,
         trial,
     )

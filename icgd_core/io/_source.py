@@ -30,12 +30,14 @@ __all__ = [
     "MIN_DETECTOR_PX",
     "FrameSource",
     "check_positions",
+    "check_positions_node",
     "human_bytes",
     "physical_memory_bytes",
     "scan_shape_suggestions",
 ]
 
 MAX_FRAMES = 2**26
+MAX_POSITION_VALUES = 2 * MAX_FRAMES  # (N, 2) positions of the largest scan read
 # Counted detector data compress 10–100× (sparse frames, bitshuffle/LZ4); a dataset that
 # declares more than 1000 times the bytes it stores is a decompression bomb or a fill-value
 # placeholder, not frames. Below 256 MiB the worst case is cheap, so small arrays (masks,
@@ -219,6 +221,23 @@ def _read_fix(exc: Exception) -> str:
     if "filter" in text or "plugin" in text:
         return "The data use a compression filter that is not installed: install icgd[formats]."
     return "The file may be truncated or corrupt: re-copy or re-upload it."
+
+
+def check_positions_node(node: Any, is_array: bool, name: str, label: str, kind: str) -> None:
+    """Before reading the positions at ``name`` in the file or store ``label``: refuse a group
+    (``is_array`` false; ``kind``: what the format calls an array) and an array with more
+    values than the positions of any scan it reads."""
+    if not is_array:
+        raise DatasetError(
+            f"'{label}': '{name}' is a group, not a positions {kind}", path=label, dataset=name
+        )
+    if node.size > MAX_POSITION_VALUES:
+        raise DatasetError(
+            f"'{label}': positions '{name}' have shape {node.shape}, far more values than a "
+            "scan's (N, 2) positions; check data.positions_path",
+            path=label,
+            dataset=name,
+        )
 
 
 def check_positions(

@@ -19,8 +19,8 @@ from icgd_core.io._attrs import ATTR_ALIASES, TEXT_ATTRS
 from icgd_core.io._source import (
     BOMB_MIN_BYTES,
     MAX_COMPRESSION_RATIO,
-    MAX_FRAMES,
     FrameSource,
+    check_positions_node,
     human_bytes,
 )
 from icgd_core.io.errors import DatasetError
@@ -41,7 +41,6 @@ __all__ = ["HDF5_SIGNATURE", "open_hdf5", "write_simulation_h5"]
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 _MAX_LISTED = 20
 _MAX_SOFT_LINKS = 16  # HDF5's own default limit on link traversals (H5L_NUM_LINKS)
-_MAX_POSITION_VALUES = 2 * MAX_FRAMES  # (N, 2) positions of the largest scan read
 
 
 def _h5py():
@@ -228,17 +227,7 @@ def _positions_reader(f, path: str):
         obj = _vetted_object(f, name, path)
         if obj is None:
             return None
-        if not isinstance(obj, h5py.Dataset):
-            raise DatasetError(
-                f"'{path}': '{name}' is a group, not a positions dataset", path=path, dataset=name
-            )
-        if obj.size > _MAX_POSITION_VALUES:
-            raise DatasetError(
-                f"'{path}': positions '{name}' have shape {obj.shape}, far more values than a "
-                "scan's (N, 2) positions; check data.positions_path",
-                path=path,
-                dataset=name,
-            )
+        check_positions_node(obj, isinstance(obj, h5py.Dataset), name, path, "dataset")
         return obj[()]
 
     return read

@@ -19,8 +19,8 @@ from icgd_core.io._attrs import ATTR_ALIASES, TEXT_ATTRS
 from icgd_core.io._source import (
     BOMB_MIN_BYTES,
     MAX_COMPRESSION_RATIO,
-    MAX_FRAMES,
     FrameSource,
+    check_positions_node,
     human_bytes,
 )
 from icgd_core.io.errors import DatasetError
@@ -223,19 +223,7 @@ def _positions_reader(node, label: str):
         found = _get(node, pname, label)
         if found is None:
             return None
-        if not isinstance(found, zarr.Array):
-            raise DatasetError(
-                f"'{label}': '{pname}' is a group, not a positions array",
-                path=label,
-                dataset=pname,
-            )
-        if found.size > 2 * MAX_FRAMES:
-            raise DatasetError(
-                f"'{label}': positions '{pname}' have shape {found.shape}, far more values than "
-                "a scan's (N, 2) positions; check data.positions_path",
-                path=label,
-                dataset=pname,
-            )
+        check_positions_node(found, isinstance(found, zarr.Array), pname, label, "array")
         return found[...]
 
     return read

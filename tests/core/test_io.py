@@ -7,6 +7,7 @@ import h5py
 import numpy as np
 import pytest
 import zarr
+from test_io_formats_merlin import mib_bytes
 
 import icgd_core.io.load as load_module
 from icgd_core.config import DataConfig, DataFormat, ExperimentConfig
@@ -47,23 +48,6 @@ def _frames(sim):
 
 def _detector_layout(dataset):
     return np.fft.fftshift(dataset.patterns, axes=(1, 2))
-
-
-def _mib(frames, depth="U16", header_bytes=384, pad=b"\x00", width=None, height=None):
-    """A Merlin file built by hand: per frame an ASCII header padded to its size, then pixels."""
-    dtype = {"U08": ">u1", "U16": ">u2", "U32": ">u4", "U64": ">u8", "R64": ">u8"}.get(depth, ">u1")
-    _, h, w = frames.shape
-    out = bytearray()
-    for i, frame in enumerate(frames):
-        head = (
-            f"MQ1,{i + 1:06d},{header_bytes:05d},01,{width or w:04d},{height or h:04d},{depth},"
-            f"   1x1,01,2024-03-01 10:00:00.000000,0.001000,0,0,0,1.200000E+1,5.110000E+2,"
-            "0.000000E+0,0.000000E+0,0.000000E+0,0.000000E+0,0.000000E+0,0.000000E+0,3RX,"
-            "MQ1A,2024-03-01T10:00:00.000000000Z,1000000ns,12,"
-        ).encode("ascii")
-        out += head.ljust(header_bytes, pad)
-        out += frame.astype(dtype).tobytes()
-    return bytes(out)
 
 
 # ---- round trips ------------------------------------------------------------------------------
@@ -173,7 +157,7 @@ def test_mib_round_trip(counts, tmp_path, depth, pad):
     if depth == "U08":
         frames = np.minimum(frames, 255)
     path = tmp_path / "scan.mib"
-    path.write_bytes(_mib(frames, depth=depth, pad=pad))
+    path.write_bytes(mib_bytes(frames, depth=depth, pad=pad))
     assert detect_format(path) is DataFormat.MIB
     info = probe_file(path, DataConfig(scan_shape=(16, 16)))
     assert (info.format, info.n_frames, info.detector_shape) == ("mib", 256, (K, K))
@@ -184,7 +168,7 @@ def test_mib_round_trip(counts, tmp_path, depth, pad):
 def test_mib_quad_header_and_non_square_frames(tmp_path):
     frames = np.arange(4 * 16 * 24, dtype=np.uint16).reshape(4, 16, 24) + 1
     path = tmp_path / "quad.mib"
-    path.write_bytes(_mib(frames, header_bytes=768))
+    path.write_bytes(mib_bytes(frames, header_bytes=768))
     header = parse_mib_header(path.read_bytes()[:768])
     assert (header.header_bytes, header.width, header.height) == (768, 24, 16)
     info = probe_file(path, DataConfig(scan_shape=(2, 2)))
@@ -288,7 +272,7 @@ def test_truncated_npy_names_the_byte_offset(sim, tmp_path):
 
 def test_truncated_and_corrupt_mib_name_frame_and_offset(counts, tmp_path):
     frames = _frames(counts)[:8]
-    raw = _mib(frames)
+    raw = mib_bytes(frames)
     record = 384 + K * K * 2
     path = tmp_path / "cut.mib"
     path.write_bytes(raw[: 5 * record + 1000])
@@ -301,7 +285,7 @@ def test_truncated_and_corrupt_mib_name_frame_and_offset(counts, tmp_path):
     message = _error(path, DataConfig(scan_shape=(2, 4)))
     assert f"frame 3 (byte offset {3 * record})" in message
     other = bytearray(raw)
-    other[6 * record : 6 * record + 384] = _mib(frames[:1], depth="U16")[:384].replace(
+    other[6 * record : 6 * record + 384] = mib_bytes(frames[:1], depth="U16")[:384].replace(
         b",0048,0048,", b",0048,0047,"
     )
     path.write_bytes(bytes(other))
@@ -311,11 +295,11 @@ def test_truncated_and_corrupt_mib_name_frame_and_offset(counts, tmp_path):
 def test_mib_raw_and_unknown_depths_are_refused(tmp_path):
     frames = np.ones((2, 16, 16), dtype=np.uint16)
     path = tmp_path / "raw.mib"
-    path.write_bytes(_mib(frames, depth="R64"))
+    path.write_bytes(mib_bytes(frames, depth="R64"))
     assert "R64" in _error(path, DataConfig(scan_shape=(1, 2)))
-    path.write_bytes(_mib(frames, depth="U01"))
+    path.write_bytes(mib_bytes(frames, depth="U01"))
     assert "U01" in _error(path, DataConfig(scan_shape=(1, 2)))
-    path.write_bytes(_mib(frames, width=60000, height=60000))
+    path.write_bytes(mib_bytes(frames, width=60000, height=60000))
     assert "truncated or mixed" in _error(path, DataConfig(scan_shape=(1, 2)))
     with pytest.raises(DatasetError, match="positions"):
         probe_file(path, DataConfig(positions_path="p"))

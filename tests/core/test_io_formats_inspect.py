@@ -26,6 +26,18 @@ def no_frame_reads(monkeypatch):
     monkeypatch.setattr(source_module.FrameSource, "_read_stored", refuse)
 
 
+def _inspect_text(capsys, *args) -> str:
+    """What ``icgd inspect ARGS`` prints (it must succeed)."""
+    assert main(["inspect", *map(str, args)]) == 0
+    return capsys.readouterr().out
+
+
+def _inspect_json(capsys, *args) -> dict:
+    """The one report of ``icgd inspect ARGS --json`` (it must succeed)."""
+    [report] = json.loads(_inspect_text(capsys, *args, "--json"))
+    return report
+
+
 def test_read_metadata_of_a_simulation_file(sim_file, sim_compress_16, no_frame_reads):
     report = read_metadata(sim_file)
     p = sim_compress_16.params
@@ -49,15 +61,13 @@ def test_read_metadata_of_a_simulation_file(sim_file, sim_compress_16, no_frame_
 
 def test_inspect_text_and_json_of_a_simulation_file(sim_file, sim_compress_16, capsys):
     p = sim_compress_16.params
-    assert main(["inspect", str(sim_file)]) == 0
-    text = capsys.readouterr().out
+    text = _inspect_text(capsys, sim_file)
     assert "format              hdf5" in text
     assert "16×16×48×48 float32" in text
     assert "energy_eV" in text
     assert "semiangle_mrad" in text
     assert "suggested config:" in text
-    assert main(["inspect", str(sim_file), "--json"]) == 0
-    [report] = json.loads(capsys.readouterr().out)
+    report = _inspect_json(capsys, sim_file)
     assert report["metadata"]["scan_step_A"] == pytest.approx(p.scan_step_A)
     experiment = report["suggested_config"]["experiment"]
     assert experiment["detector_pixel_mrad"] == pytest.approx(p.detector_pixel_mrad)
@@ -66,14 +76,12 @@ def test_inspect_text_and_json_of_a_simulation_file(sim_file, sim_compress_16, c
 def test_inspect_npy(tmp_path, capsys):
     path = tmp_path / "stack.npy"
     np.save(path, np.ones((20, 32, 32), np.uint16))
-    assert main(["inspect", str(path)]) == 0
-    text = capsys.readouterr().out
+    text = _inspect_text(capsys, path)
     assert "format              npy" in text
     assert "scan shape          unknown" in text
     assert "data.scan_shape" in text
     assert "metadata            none found" in text
-    assert main(["inspect", str(path), "--json"]) == 0
-    [report] = json.loads(capsys.readouterr().out)
+    report = _inspect_json(capsys, path)
     assert report["n_frames"] == 20
     assert report["scan_shape"] is None
     assert report["suggested_config"] == {"experiment": {}, "data": {"format": "npy"}}
@@ -84,8 +92,7 @@ def test_inspect_mib_with_hdr(tmp_path, capsys):
     write_mib(tmp_path / "scan.mib", frames)
     write_hdr(tmp_path / "scan.hdr", frames=12, per_trigger=4)
     for name in ("scan.mib", "scan.hdr"):
-        assert main(["inspect", str(tmp_path / name), "--json"]) == 0
-        [report] = json.loads(capsys.readouterr().out)
+        report = _inspect_json(capsys, tmp_path / name)
         assert report["format"] == "mib"
         assert report["scan_shape"] == [3, 4]
         assert report["scan_shape_source"] == "Merlin .hdr"
@@ -98,8 +105,7 @@ def test_inspect_mib_with_hdr(tmp_path, capsys):
             "frame_offset": 2,
         }
         assert "data.frame_offset = 2" in report["problems"][0]
-    assert main(["inspect", str(tmp_path / "scan.mib")]) == 0
-    text = capsys.readouterr().out
+    text = _inspect_text(capsys, tmp_path / "scan.mib")
     assert "3×4 (Merlin .hdr)" in text
     assert "extra frames        2" in text
 
@@ -108,8 +114,7 @@ def test_inspect_velox_frames_last(tmp_path, capsys):
     from test_io_formats_layout import VELOX, _frames, _velox
 
     path = _velox(tmp_path / "v.emd", _frames())
-    assert main(["inspect", str(path), "--dataset-path", VELOX, "--json"]) == 0
-    [report] = json.loads(capsys.readouterr().out)
+    report = _inspect_json(capsys, path, "--dataset-path", VELOX)
     assert report["axis_order"] == "frames_last"
     assert report["detector_shape"] == [64, 64]
     assert report["metadata"]["energy_eV"] == 300e3

@@ -15,21 +15,39 @@ EXPERIMENT = ExperimentConfig(
 )
 
 
-def write_mib(path, frames, *, depth="U16", chips=1, layout="1x1"):
-    """A Merlin .mib: per frame an ASCII header padded to its size, then big-endian pixels."""
-    dtype = {"U08": ">u1", "U16": ">u2", "U32": ">u4"}[depth]
-    header_bytes = 384 if chips == 1 else 768
+def mib_bytes(
+    frames,
+    *,
+    depth="U16",
+    chips=1,
+    layout="1x1",
+    header_bytes=None,
+    pad=b"\x00",
+    width=None,
+    height=None,
+) -> bytes:
+    """A Merlin .mib built by hand: per frame an ASCII header padded to its size (default 384
+    bytes, 768 for several chips), then big-endian pixels. An unknown ``depth`` writes bytes;
+    ``width``/``height`` (default the frames') are what the headers declare."""
+    dtype = {"U08": ">u1", "U16": ">u2", "U32": ">u4", "U64": ">u8", "R64": ">u8"}.get(depth, ">u1")
+    if header_bytes is None:
+        header_bytes = 384 if chips == 1 else 768
     _, h, w = frames.shape
     out = bytearray()
     for i, frame in enumerate(frames):
         head = (
-            f"MQ1,{i + 1:06d},{header_bytes:05d},{chips:02d},{w:04d},{h:04d},{depth},"
-            f"{layout:>6},{2**chips - 1:02X},2024-03-01 10:00:00.000000,0.001000,0,0,0,"
+            f"MQ1,{i + 1:06d},{header_bytes:05d},{chips:02d},{width or w:04d},{height or h:04d},"
+            f"{depth},{layout:>6},{2**chips - 1:02X},2024-03-01 10:00:00.000000,0.001000,0,0,0,"
             "1.200000E+1,5.110000E+2,0.000000E+0,0.000000E+0,0.000000E+0,0.000000E+0,"
             "0.000000E+0,0.000000E+0,3RX,MQ1A,2024-03-01T10:00:00.000000000Z,1000000ns,12,"
         ).encode("ascii")
-        out += head.ljust(header_bytes, b"\x00") + frame.astype(dtype).tobytes()
-    path.write_bytes(bytes(out))
+        out += head.ljust(header_bytes, pad) + frame.astype(dtype).tobytes()
+    return bytes(out)
+
+
+def write_mib(path, frames, **options):
+    """:func:`mib_bytes` written to ``path``; the path."""
+    path.write_bytes(mib_bytes(frames, **options))
     return path
 
 

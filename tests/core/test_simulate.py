@@ -325,6 +325,16 @@ def test_cli_case_list_matches_the_enum():
     assert tuple(c.value for c in ErrorCase) == CASES
 
 
+def _assert_file_holds(out, expected, frames: int):
+    """The file at ``out`` loads (default data config) to the patterns of ``expected``, a
+    simulation of ``frames`` 64-px patterns; the dataset."""
+    ds = load_dataset(out, DataConfig(), expected.params.experiment())
+    np.testing.assert_array_equal(
+        np.fft.fftshift(ds.patterns, axes=(1, 2)), expected.patterns.reshape(frames, 64, 64)
+    )
+    return ds
+
+
 def test_cli_writes_a_loadable_file(tmp_path, capsys):
     out = tmp_path / "sub" / "rot.h5"
     rc = main(
@@ -349,10 +359,7 @@ def test_cli_writes_a_loadable_file(tmp_path, capsys):
         SimulationParams(scan_shape=(6, 6), dose_e_per_A2=2e4),
         np.random.default_rng(3),
     )
-    ds = load_dataset(out, DataConfig(), expected.params.experiment())
-    np.testing.assert_array_equal(
-        np.fft.fftshift(ds.patterns, axes=(1, 2)), expected.patterns.reshape(36, 64, 64)
-    )
+    ds = _assert_file_holds(out, expected, 36)
     np.testing.assert_allclose(ds.positions_true_A, expected.positions_true_A)
 
 
@@ -367,10 +374,7 @@ def test_cli_writes_sharp_oversampled_data(tmp_path):
                          crystal=CrystalParams(column_sigma_A=0.15)),
         np.random.default_rng(0),
     )
-    ds = load_dataset(out, DataConfig(), expected.params.experiment())
-    np.testing.assert_array_equal(
-        np.fft.fftshift(ds.patterns, axes=(1, 2)), expected.patterns.reshape(9, 64, 64)
-    )
+    _assert_file_holds(out, expected, 9)
     with h5py.File(out) as f:
         assert f.attrs["oversample"] == 2
         assert json.loads(f.attrs["crystal_json"])["column_sigma_A"] == 0.15
@@ -385,10 +389,7 @@ def test_cli_writes_defocused_data(tmp_path, capsys):
         ErrorCase.NONE, SimulationParams(scan_shape=(3, 3), defocus_A=150.0),
         np.random.default_rng(0),
     )
-    ds = load_dataset(out, DataConfig(), expected.params.experiment())
-    np.testing.assert_array_equal(
-        np.fft.fftshift(ds.patterns, axes=(1, 2)), expected.patterns.reshape(9, 64, 64)
-    )
+    _assert_file_holds(out, expected, 9)
     with h5py.File(out) as f:
         assert f.attrs["defocus_A"] == 150.0
         assert f.attrs["C10_A"] == -150.0

@@ -7,9 +7,9 @@ server, resumes the upload to the same dataset and the same sha256.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import shutil
 import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -17,8 +17,20 @@ import httpx
 import pytest
 from _serve import ServeProcess, free_port, icgd_command
 
-from icgd.client import Client, ClientOptions, RetryPolicy, ServerUnreachable, UploadOptions
-from icgd.client._upload import ResumeFile
+_CLIENT_TESTS = str(Path(__file__).resolve().parents[1] / "client")
+if _CLIENT_TESTS not in sys.path:
+    sys.path.insert(0, _CLIENT_TESTS)
+
+from _client_testkit import sha256_of  # noqa: E402
+
+from icgd.client import (  # noqa: E402
+    Client,
+    ClientOptions,
+    RetryPolicy,
+    ServerUnreachable,
+    UploadOptions,
+)
+from icgd.client._upload import ResumeFile  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -82,14 +94,6 @@ class _Stream(httpx.SyncByteStream):
         yield from self.chunks
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as fh:
-        while block := fh.read(1 << 20):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def test_an_upload_cut_by_a_server_kill_resumes_to_the_same_sha256(fault_data, tmp_path):
     path = tmp_path / "killed-upload.h5"
     shutil.copyfile(fault_data.path, path)
@@ -128,5 +132,5 @@ def test_an_upload_cut_by_a_server_kill_resumes_to_the_same_sha256(fault_data, t
         assert dataset.id == entry["dataset_id"]  # the same dataset, resumed
         assert dataset.status == "ready", dataset
     (stored,) = list((storage / "datasets").glob(f"*/{path.name}"))
-    assert _sha256(stored) == _sha256(path)
+    assert sha256_of(stored) == sha256_of(path)
     assert ResumeFile(resume_file).load() == {}

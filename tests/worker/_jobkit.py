@@ -78,8 +78,9 @@ def add_ready_dataset(store: JobStore, path: Path, owner: str = "alice") -> str:
     return dataset.id
 
 
-def wait_for(what: str, predicate: Callable[[], Any], timeout_s: float = 60.0) -> Any:
-    """Poll `predicate` every 20 ms until it returns something truthy; fail after `timeout_s`."""
+def wait_for(what: str, predicate: Callable[[], Any], timeout_s: float = 300.0) -> Any:
+    """Poll `predicate` every 20 ms until it returns something truthy; fail after `timeout_s`
+    (a hang guard only: generous, since CI may share its cores with other work)."""
     deadline = time.monotonic() + timeout_s
     while True:
         value = predicate()

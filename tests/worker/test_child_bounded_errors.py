@@ -45,15 +45,23 @@ def reads(monkeypatch) -> list[tuple[int, int]]:
     return seen
 
 
-def _run(db, dataset_id: str, config: dict, storage: Path, *, cancel: bool = False) -> Job:
+def _run(db, path: Path, config: dict, storage: Path, *, cancel: bool = False) -> Job:
+    """A job on a ready dataset of `path`, run by the child in this process; the job after."""
     url, store = db
-    job = store.create_job("alice", dataset_id, config)
+    job = store.create_job("alice", add_ready_dataset(store, path), config)
     assert store.claim("w1", 60).id == job.id
     if cancel:
         store.request_cancel(job.id)
     spec = ChildSpec(url, str(storage), job.id, "w1", 60.0, 0.05, 0)
     assert run_job(spec) == ChildExit.SETTLED
     return store.get_job(job.id)
+
+
+def _user_error(job: Job) -> str:
+    """The detail of the failure of `job`, which must be the user's."""
+    assert job.status is JobStatus.FAILED
+    assert job.error.kind is ErrorKind.USER_ERROR, job.error.detail
+    return job.error.detail
 
 
 def _config(tiny_data, **experiment) -> dict:
@@ -65,8 +73,7 @@ def _config(tiny_data, **experiment) -> dict:
 def test_a_cancel_is_honoured_while_the_dataset_loads(db, tiny_data, tmp_path, monkeypatch, reads):
     # one scan row (8 patterns of 32 x 32 float32) per block: the 8 x 8 scan takes 8 blocks
     monkeypatch.setattr(icgd_core.io.load, "_CHUNK_BYTES", 8 * 32 * 32 * 4, raising=True)
-    dataset_id = add_ready_dataset(db[1], tiny_data.path)
-    job = _run(db, dataset_id, _config(tiny_data), tmp_path / "s", cancel=True)
+    job = _run(db, tiny_data.path, _config(tiny_data), tmp_path / "s", cancel=True)
     assert job.status is JobStatus.CANCELLED
     assert job.result_path is None
     assert not (tmp_path / "s" / "jobs" / job.id / "results.zarr").exists()
@@ -75,30 +82,24 @@ def test_a_cancel_is_honoured_while_the_dataset_loads(db, tiny_data, tmp_path, m
 
 def test_without_a_cancel_the_loader_reads_every_block(db, tiny_data, tmp_path, monkeypatch, reads):
     monkeypatch.setattr(icgd_core.io.load, "_CHUNK_BYTES", 8 * 32 * 32 * 4, raising=True)
-    dataset_id = add_ready_dataset(db[1], tiny_data.path)
-    job = _run(db, dataset_id, _config(tiny_data), tmp_path / "s")
+    job = _run(db, tiny_data.path, _config(tiny_data), tmp_path / "s")
     assert job.status is JobStatus.SUCCEEDED, job.error
     assert len(reads) == 8
 
 
 @pytest.mark.parametrize("step", [50.0, 10000.0])
 def test_the_child_rechecks_the_geometry_before_loading(db, tiny_data, tmp_path, reads, step):
-    dataset_id = add_ready_dataset(db[1], tiny_data.path)
-    job = _run(db, dataset_id, _config(tiny_data, scan_step_A=step), tmp_path / "s")
-    assert job.status is JobStatus.FAILED
-    assert job.error.kind is ErrorKind.USER_ERROR
-    assert job.error.detail.startswith("experiment.scan_step_A: ")
+    config = _config(tiny_data, scan_step_A=step)
+    detail = _user_error(_run(db, tiny_data.path, config, tmp_path / "s"))
+    assert detail.startswith("experiment.scan_step_A: ")
     assert reads == []
 
 
 def test_the_child_rechecks_the_memory_before_loading(db, tiny_data, tmp_path, reads, monkeypatch):
     monkeypatch.setenv(MEMORY_LIMIT_ENV, str(2**26))
-    dataset_id = add_ready_dataset(db[1], tiny_data.path)
-    job = _run(db, dataset_id, _config(tiny_data), tmp_path / "s")
-    assert job.status is JobStatus.FAILED
-    assert job.error.kind is ErrorKind.USER_ERROR
-    assert "the job needs about" in job.error.detail
-    assert "a job may use at most 0.0625 GiB here" in job.error.detail
+    detail = _user_error(_run(db, tiny_data.path, _config(tiny_data), tmp_path / "s"))
+    assert "the job needs about" in detail
+    assert "a job may use at most 0.0625 GiB here" in detail
     assert reads == []
 
 
@@ -108,23 +109,17 @@ def test_negative_intensities_are_a_user_error(db, tiny_data, tmp_path):
     with h5py.File(path, "r+") as f:
         cube = f["datacube"]
         cube[0, 0] = -np.abs(cube[0, 0])  # background subtracted too far: no signal left
-    dataset_id = add_ready_dataset(db[1], path)
-    job = _run(db, dataset_id, _config(tiny_data), tmp_path / "s")
-    assert job.status is JobStatus.FAILED
-    assert job.error.kind is ErrorKind.USER_ERROR, job.error.detail
-    assert "negative.h5" in job.error.detail
-    assert str(tmp_path) not in job.error.detail
+    detail = _user_error(_run(db, path, _config(tiny_data), tmp_path / "s"))
+    assert "negative.h5" in detail
+    assert str(tmp_path) not in detail
 
 
 def test_data_calibration_cannot_use_are_a_user_error(db, tiny_data, tmp_path):
     path = tmp_path / "small.h5"
     with h5py.File(tiny_data.path) as src, h5py.File(path, "w") as dst:
         dst["datacube"] = src["datacube"][:4, :4]  # calibration needs 5 x 5 positions
-    dataset_id = add_ready_dataset(db[1], path)
-    job = _run(db, dataset_id, _config(tiny_data), tmp_path / "s")
-    assert job.status is JobStatus.FAILED
-    assert job.error.kind is ErrorKind.USER_ERROR, job.error.detail
-    assert job.error.detail.startswith("calibration failed: scan_shape: (4, 4)")
+    detail = _user_error(_run(db, path, _config(tiny_data), tmp_path / "s"))
+    assert detail.startswith("calibration failed: scan_shape: (4, 4)")
 
 
 def test_a_garbage_npy_header_is_a_user_error(db, tiny_data, tmp_path):
@@ -132,12 +127,9 @@ def test_a_garbage_npy_header_is_a_user_error(db, tiny_data, tmp_path):
     header += b" " * (-(10 + len(header) + 1) % 64) + b"\n"
     path = tmp_path / "garbage.npy"
     path.write_bytes(b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header + b"\0" * 64)
-    dataset_id = add_ready_dataset(db[1], path)
-    job = _run(db, dataset_id, _config(tiny_data), tmp_path / "s")
-    assert job.status is JobStatus.FAILED
-    assert job.error.kind is ErrorKind.USER_ERROR, job.error.detail
-    assert "garbage.npy" in job.error.detail
-    assert str(tmp_path) not in job.error.detail
+    detail = _user_error(_run(db, path, _config(tiny_data), tmp_path / "s"))
+    assert "garbage.npy" in detail
+    assert str(tmp_path) not in detail
 
 
 def test_a_reader_error_other_than_dataset_error_is_a_user_error(
@@ -147,13 +139,10 @@ def test_a_reader_error_other_than_dataset_error_is_a_user_error(
         raise ValueError(f"unexpected token at byte 17 of {path}")
 
     monkeypatch.setattr("worker.child.load_dataset", unparseable)
-    dataset_id = add_ready_dataset(db[1], tiny_data.path)
-    job = _run(db, dataset_id, _config(tiny_data), tmp_path / "s")
-    assert job.status is JobStatus.FAILED
-    assert job.error.kind is ErrorKind.USER_ERROR
-    assert job.error.detail.startswith(f"{tiny_data.path.name}: the file cannot be read")
-    assert "unexpected token at byte 17" in job.error.detail
-    assert str(tiny_data.path) not in job.error.detail
+    detail = _user_error(_run(db, tiny_data.path, _config(tiny_data), tmp_path / "s"))
+    assert detail.startswith(f"{tiny_data.path.name}: the file cannot be read")
+    assert "unexpected token at byte 17" in detail
+    assert str(tiny_data.path) not in detail
 
 
 def test_an_internal_error_shows_a_reference_and_logs_the_traceback(
@@ -163,9 +152,8 @@ def test_an_internal_error_shows_a_reference_and_logs_the_traceback(
         raise RuntimeError("secret detail at /srv/icgd/internal")
 
     monkeypatch.setattr("worker.child.reconstruct", broken)
-    dataset_id = add_ready_dataset(db[1], tiny_data.path)
     with caplog.at_level(logging.ERROR, logger="icgd.worker.child"):
-        job = _run(db, dataset_id, _config(tiny_data), tmp_path / "s")
+        job = _run(db, tiny_data.path, _config(tiny_data), tmp_path / "s")
     assert job.status is JobStatus.FAILED
     assert job.error.kind is ErrorKind.SYSTEM_ERROR
     detail = job.error.detail

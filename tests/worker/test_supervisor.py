@@ -80,7 +80,7 @@ def test_a_job_runs_to_success_with_results_previews_and_progress(db, tiny_data,
             if not seen or seen[-1] != now.progress:
                 seen.append(now.progress)
             time.sleep(0.01)
-        wait_for("the child to be reaped", lambda: supervisor.running() == {}, 30)
+        wait_for("the child to be reaped", lambda: supervisor.running() == {})
     done = db.get_job(job.id)
     assert done.status is JobStatus.SUCCEEDED, done.error
     assert done.attempt == 1
@@ -141,7 +141,7 @@ def test_cancel_stops_a_running_job_and_keeps_partial_results(
     with running_supervisor(store_url, tmp_path / "storage", settings=patient):
         wait_for("20 iterations", lambda: _iteration(store, job.id) >= 20)
         store.request_cancel(job.id)
-        done = wait_for("cancelled", lambda: _status(store, job.id, JobStatus.CANCELLED), 120)
+        done = wait_for("cancelled", lambda: _status(store, job.id, JobStatus.CANCELLED))
     # Cooperative: the child itself saw the request and saved its partial results (a child
     # stopped by a signal is released, and a released cancelled job has none).
     assert done.result_path is not None
@@ -164,8 +164,8 @@ def test_a_child_killed_on_its_last_attempt_fails_the_job_worker_lost(db, tiny_d
                 lambda a=attempt: _iterating(db, job.id, a),
             )
             os.kill(supervisor.running()[job.id], signal.SIGKILL)  # what the OOM killer does
-        failed = wait_for("failed", lambda: _status(db, job.id, JobStatus.FAILED), 30)
-        wait_for("the child to be reaped", lambda: supervisor.running() == {}, 30)
+        failed = wait_for("failed", lambda: _status(db, job.id, JobStatus.FAILED))
+        wait_for("the child to be reaped", lambda: supervisor.running() == {})
     assert failed.attempt == 2
     assert failed.error.kind is ErrorKind.WORKER_LOST
     assert failed.error.detail.startswith("the job process was killed by SIGKILL (9)")
@@ -186,7 +186,7 @@ def test_an_unresponsive_child_is_terminated_then_killed_on_cancel(db, tiny_data
         os.kill(pid, signal.SIGSTOP)  # hung: it can neither see the cancel nor handle SIGTERM
         try:
             db.request_cancel(job.id)
-            done = wait_for("cancelled", lambda: _status(db, job.id, JobStatus.CANCELLED), 20)
+            done = wait_for("cancelled", lambda: _status(db, job.id, JobStatus.CANCELLED))
         finally:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGCONT)
@@ -279,30 +279,27 @@ def _signals(caplog: pytest.LogCaptureFixture) -> list[str]:
     return sent
 
 
-def _stub_job(db: JobStore, tmp_path: Path):
+@contextlib.contextmanager
+def _stubborn_supervisor(db: JobStore, tmp_path: Path, stubborn_python: str, caplog):
+    """A supervisor on a manual clock (SLOW settings) whose one job runs the stub child:
+    `(clock, job, supervisor, child pid)` once the child ignores SIGTERM."""
+    caplog.set_level(logging.INFO, logger="icgd.worker")
+    clock = ManualClock()
     dataset = add_ready_dataset(db, tmp_path / "stubborn-child")  # never read by the stub
-    return db.create_job("alice", dataset, {})
-
-
-def _stub_ready(supervisor, job_id: str, tmp_path: Path) -> int:
-    """The stub child's pid, once it ignores SIGTERM."""
-    pid = supervisor.running()[job_id]
-    wait_for("the stub child to start", (tmp_path / f"ready-{pid}").exists)
-    return pid
+    job = db.create_job("alice", dataset, {})
+    with running_supervisor(
+        _url(db), tmp_path / "storage", settings=SLOW, clock=clock, python=stubborn_python
+    ) as supervisor:
+        clock.settle()  # the first turn (t = 0) claimed the job and started its child
+        pid = supervisor.running()[job.id]
+        wait_for("the stub child to start", (tmp_path / f"ready-{pid}").exists)
+        yield clock, job, supervisor, pid
 
 
 def test_cancel_escalates_to_sigterm_then_sigkill_after_the_grace_periods(
     db, tmp_path, stubborn_python, caplog
 ):
-    caplog.set_level(logging.INFO, logger="icgd.worker")
-    clock = ManualClock()
-    job = _stub_job(db, tmp_path)
-    url, storage = _url(db), tmp_path / "storage"
-    with running_supervisor(
-        url, storage, settings=SLOW, clock=clock, python=stubborn_python
-    ) as supervisor:
-        clock.settle()  # the first turn (t = 0) claimed the job and started its child
-        _stub_ready(supervisor, job.id, tmp_path)
+    with _stubborn_supervisor(db, tmp_path, stubborn_python, caplog) as (clock, job, _, _):
         assert db.get_job(job.id).status is JobStatus.RUNNING
         db.request_cancel(job.id)
         renewed_at, sent_at = [], {}
@@ -331,15 +328,9 @@ def test_cancel_escalates_to_sigterm_then_sigkill_after_the_grace_periods(
 def test_stop_gives_children_the_shutdown_grace_then_sigkill_and_releases_the_job(
     db, tmp_path, stubborn_python, caplog
 ):
-    caplog.set_level(logging.INFO, logger="icgd.worker")
-    clock = ManualClock()
-    job = _stub_job(db, tmp_path)
-    url, storage = _url(db), tmp_path / "storage"
-    with running_supervisor(url, storage, settings=SLOW, clock=clock, python=stubborn_python) as (
-        supervisor
+    with _stubborn_supervisor(db, tmp_path, stubborn_python, caplog) as (
+        clock, job, supervisor, pid
     ):
-        clock.settle()
-        pid = _stub_ready(supervisor, job.id, tmp_path)
         waits = clock.waits
         supervisor.stop()
         clock.settle(waits + 1)  # the loop's wait returned (stop); the shutdown sleeps
