@@ -2,8 +2,10 @@
 
 Layout: ``object`` (complex64, chunked), ``probe``, ``positions/{nominal, calibrated, final}``,
 ``positions/history/<stage>``, ``shifts/{affine, line, lpf, hpf, unconstrained}``,
-``metrics/{error, position_update_rms}``; attributes hold the config, the dataset sha256, the
-software version, timings, the calibration and the LPF cut-off. The group is written into a
+``metrics/{error, position_update_rms}``, optional ``analysis/<name>`` (the precision
+analysis: ``positions_A``, ``species``, ``displacements_A``, ...); attributes hold the config,
+the dataset sha256, the software version, timings, the calibration, the LPF cut-off and (from
+the worker) the ``precision`` summary. The group is written into a
 temporary sibling directory and renamed into place, so a reader never sees half a result.
 """
 
@@ -60,11 +62,16 @@ def _write_array(group: zarr.Group, key: str, data: np.ndarray, **attrs: Any) ->
 
 
 def write_results(
-    result: ReconstructionResult, path: str | os.PathLike, *, attrs: Mapping[str, Any] | None = None
+    result: ReconstructionResult,
+    path: str | os.PathLike,
+    *,
+    attrs: Mapping[str, Any] | None = None,
+    analysis: Mapping[str, np.ndarray | tuple[np.ndarray, Mapping[str, Any]]] | None = None,
 ) -> Path:
     """Write ``result`` to the zarr group at ``path`` (replacing it whole) and return the path.
 
-    ``attrs`` adds root attributes (e.g. the dataset sha256, the job id).
+    ``attrs`` adds root attributes (e.g. the dataset sha256, the job id, a ``precision``
+    summary). ``analysis`` adds arrays ``analysis/<name>``: an array, or ``(array, attrs)``.
     """
     final = Path(path)
     final.parent.mkdir(parents=True, exist_ok=True)
@@ -86,6 +93,9 @@ def write_results(
                      definition="Σ(|Ψ|−√I)² / ΣI per iteration")
         _write_array(group, "metrics/position_update_rms",
                      np.asarray(result.position_update_rms_A, dtype=np.float64), unit="Å")
+        for name, entry in (analysis or {}).items():
+            data, extra = entry if isinstance(entry, tuple) else (entry, {})
+            _write_array(group, f"analysis/{name}", np.asarray(data), **dict(extra))
         root_attrs: dict[str, Any] = {
             "config": json.loads(result.config_json),
             "software_version": software_version(),

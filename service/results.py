@@ -1,4 +1,5 @@
-"""Results of a job: a manifest, the zarr v3 store served read-only, a streamed zip, previews.
+"""Results of a job: a manifest, the zarr v3 store served read-only, a streamed zip, previews
+and the report (``report.html``, self-contained, written by the worker next to the previews).
 
 ``/v1/jobs/{id}/results/zarr/`` is a plain read-only HTTP view of the job's ``results.zarr``
 folder: GET and HEAD with byte ranges (``bytes=a-b``, ``a-``, suffix ``-n``), 404 for keys
@@ -32,6 +33,16 @@ router = APIRouter(prefix="/v1/jobs", tags=["results"], responses=PROBLEM_RESPON
 _RANGE = re.compile(r"^\s*([0-9]{0,19})\s*-\s*([0-9]{0,19})\s*$")  # ASCII, int64
 _ZIP_BLOCK = 4 * 2**20
 _ZIP64_FROM = 2**31
+_REPORT = "report.html"
+# the report is self-contained: inline styles and data: images, nothing else may load or run
+_REPORT_HEADERS = {
+    "Cache-Control": "no-cache",
+    "X-Content-Type-Options": "nosniff",
+    "Content-Security-Policy": (
+        "default-src 'none'; img-src data:; style-src 'unsafe-inline'; "
+        "frame-ancestors 'none'; base-uri 'none'; form-action 'none'"
+    ),
+}
 
 
 class ArrayEntry(BaseModel):
@@ -109,6 +120,11 @@ async def results_manifest(
         for name in PREVIEW_NAMES
         if (previews_dir / f"{name}.png").is_file()
     }
+    report = (
+        {"report": str(request.url_for("results_report", job_id=job.id))}
+        if (state.layout.job_dir(job.id) / _REPORT).is_file()
+        else {}
+    )
     return ResultsManifest(
         job_id=job.id,
         status=job.status.value,
@@ -120,6 +136,7 @@ async def results_manifest(
             "zarr": f"{base}/zarr",
             "zip": str(request.url_for("results_zip", job_id=job.id)),
             "job": str(request.url_for("get_job", job_id=job.id)),
+            **report,
         },
     )
 
@@ -228,10 +245,13 @@ def _zip_members(job_dir: Path, results: Path) -> list[tuple[Path, str]]:
     ]
     previews = job_dir / "previews"
     members += [
-        (previews / f"{n}.png", f"previews/{n}.png")
+        (previews / f"{n}{suffix}", f"previews/{n}{suffix}")
         for n in PREVIEW_NAMES
-        if (previews / f"{n}.png").is_file()
+        for suffix in (".png", ".svg")
+        if (previews / f"{n}{suffix}").is_file()
     ]
+    if (job_dir / _REPORT).is_file():
+        members.append((job_dir / _REPORT, _REPORT))
     return members
 
 
@@ -254,13 +274,13 @@ def _zip_stream(members: list[tuple[Path, str]]) -> Iterator[bytes]:
 
 @router.get(
     "/{job_id}/results.zip",
-    summary="The results store and previews as one zip (streamed)",
+    summary="The results store, previews and report as one zip (streamed)",
     response_class=StreamingResponse,
     responses={200: {"content": {"application/zip": {}}}},
 )
 async def results_zip(job_id: str, state: StateDep, user: CurrentUser) -> StreamingResponse:
-    """``results.zarr/…`` (open it with ``zarr.storage.ZipStore`` or unpack it) and
-    ``previews/*.png``."""
+    """``results.zarr/…`` (open it with ``zarr.storage.ZipStore`` or unpack it),
+    ``previews/*.png`` and ``*.svg``, and ``report.html``."""
     job = await owned_job(state, job_id, user)
     root = await off_loop(_results_dir, state.layout, job)
     members = await off_loop(_zip_members, state.layout.job_dir(job.id), root)
@@ -292,3 +312,23 @@ async def results_preview(
             slug="not-found",
         )
     return FileResponse(path, media_type="image/png", headers={"Cache-Control": "no-cache"})
+
+
+@router.get(
+    "/{job_id}/report",
+    summary="The job's report (self-contained HTML)",
+    response_class=FileResponse,
+    responses={200: {"content": {"text/html": {}}}},
+)
+async def results_report(job_id: str, state: StateDep, user: CurrentUser) -> FileResponse:
+    """One HTML page with the config, the calibration record, the timings, the plots and the
+    precision analysis, as written by the worker with the results."""
+    job = await owned_job(state, job_id, user)
+    path = state.layout.job_dir(job.id) / _REPORT
+    if not await off_loop(path.is_file):
+        raise Problem(
+            404,
+            f"job {job.id} has no report (it appears when the job writes results)",
+            slug="not-found",
+        )
+    return FileResponse(path, media_type="text/html; charset=utf-8", headers=_REPORT_HEADERS)
