@@ -1,5 +1,11 @@
 """Datasets: declare files and get one tus upload URL each, or register a server-side file.
 
+A dataset is a set of files with roles (``icgd_core.io.fileset``): exactly one ``data`` file
+(the one the readers open), its ``header`` (a Merlin ``.hdr`` of the same stem beside its
+``.mib``) and ``companion`` files the uploader keeps with it (never read). Roles are inferred
+from the names or given in ``files[i].role``; a file that would play no role is refused (422
+naming it) when the dataset is declared. The record lists the data file first.
+
 ``metadata["data"]``, when present, is a ``DataConfig`` (where the patterns are inside the
 file, the scan shape of a frame stack, ...) used by the format probe and, unless a job's
 config names its own ``data`` section, by the jobs on this dataset.
@@ -17,7 +23,8 @@ from typing import Annotated, Any, Self
 from fastapi import APIRouter, Query, Request, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from icgd_core.config import DataConfig
+from icgd_core.config import DataConfig, DataFormat
+from icgd_core.io.fileset import FileRole, FileSetError, assign_roles, header_name_for
 from service.deps import CurrentUser, off_loop
 from service.layout import check_file_name
 from service.limits import MAX_METADATA_BYTES, MAX_PAGE_LIMIT, MAX_PAGE_OFFSET, json_size
@@ -55,6 +62,10 @@ class FileDeclaration(BaseModel):
     """Exact size in bytes."""
     sha256: str = Field(pattern=r"^[0-9a-fA-F]{64}$")
     """Hex sha256 of the whole file; verified once the last byte arrives."""
+    role: FileRole | None = None
+    """``data`` (the file the readers open: exactly one), ``header`` (a Merlin ``.hdr`` beside
+    the ``.mib`` of the same stem) or ``companion`` (kept with the dataset, never read); left
+    out, it is inferred from the names."""
 
     @field_validator("name")
     @classmethod
@@ -87,7 +98,8 @@ class DatasetCreate(BaseModel):
     name: str = Field(min_length=1, max_length=200)
     """Human-readable name."""
     files: list[FileDeclaration] = Field(default_factory=list, max_length=_MAX_FILES)
-    """The files to upload; the first one holds the patterns."""
+    """The files to upload, in any order: exactly one data file (an HDF5/EMD, .npy or Merlin
+    .mib by its name, or the one with role ``data``), its header and companions."""
     metadata: dict[str, Any] = Field(default_factory=dict)
     """Free-form metadata; ``metadata.data`` (a DataConfig) tells the probe how to read it."""
     source: SourceSpec | None = None
@@ -123,6 +135,8 @@ class DatasetFileDocument(BaseModel):
     name: str
     size: int
     sha256: str | None
+    role: FileRole | None
+    """``data``, ``header`` or ``companion`` (none: a file of a dataset created before roles)."""
     upload_url: str | None
     """tus URL to PATCH the bytes to (none for a registered server-side file)."""
     offset: int
@@ -162,7 +176,9 @@ def dataset_document(request: Request, dataset: Dataset, uploads: list[Upload]) 
     """The API view of a dataset and its uploads."""
     by_name = {u.file_name: u for u in uploads}
     files = []
-    for entry in dataset.files:
+    legacy = not any(e.get("role") for e in dataset.files)
+    for i, entry in enumerate(dataset.files):
+        role = entry.get("role") or (FileRole.DATA if legacy and i == 0 else None)
         upload = by_name.get(entry["name"])
         registered = upload is None and dataset.status is not DatasetStatus.UPLOADING
         done = registered or (upload is not None and upload.completed is not None)
@@ -171,6 +187,7 @@ def dataset_document(request: Request, dataset: Dataset, uploads: list[Upload]) 
                 name=entry["name"],
                 size=int(entry["size"]),
                 sha256=entry.get("sha256"),
+                role=role,
                 upload_url=None if upload is None else upload_url(request, upload.id),
                 offset=int(entry["size"]) if done else (0 if upload is None else upload.offset),
                 complete=done,
@@ -180,7 +197,7 @@ def dataset_document(request: Request, dataset: Dataset, uploads: list[Upload]) 
     names.update({u.path: u.file_name for u in uploads if u.path})
     info = None if dataset.info is None else _scrubbed(dataset.info, names)
     if info is not None and "path" in info and dataset.files:
-        info["path"] = dataset.files[0]["name"]
+        info["path"] = _data_entry(dataset.files)["name"]
     return DatasetDocument(
         id=dataset.id,
         name=dataset.name,
@@ -219,6 +236,69 @@ def _check_data_hints(metadata: dict[str, Any]) -> None:
             FieldError(loc=list(e["loc"]), msg=e["msg"], type=e["type"]) for e in exc.errors()
         ]
         raise validation_problem(errors, prefix=("body", "metadata", "data")) from None
+
+
+def _data_entry(files: list[dict[str, Any]]) -> dict[str, Any]:
+    return next((e for e in files if e.get("role") == FileRole.DATA), files[0])
+
+
+def _data_format(metadata: dict[str, Any]) -> DataFormat:
+    data = metadata.get("data")
+    value = data.get("format") if isinstance(data, dict) else None
+    try:
+        return DataFormat(value) if value else DataFormat.AUTO
+    except ValueError:  # _check_data_hints has refused it already
+        return DataFormat.AUTO
+
+
+def _assign_roles(body: "DatasetCreate") -> list[FileRole]:
+    """The role of each declared file, or a 422 naming the file that has none (or the wrong
+    one), at ``files.<i>.role`` (``files.<i>.name`` when the name is what must change)."""
+    try:
+        return assign_roles(
+            [f.name for f in body.files],
+            [f.role for f in body.files],
+            data_format=_data_format(body.metadata),
+        )
+    except FileSetError as exc:
+        loc: list[str | int] = ["files", exc.index, exc.field]
+        error = FieldError(loc=loc, msg=str(exc), type="file_role")
+        raise validation_problem([error], prefix=("body",)) from None
+
+
+def _with_roles(files: list[dict[str, Any]], roles: list[FileRole]) -> list[dict[str, Any]]:
+    """The record's files with their roles, the data file first (then the others in the
+    order declared), so that a reader of ``files[0]`` still finds the data file."""
+    tagged = [{**entry, "role": role.value} for entry, role in zip(files, roles, strict=True)]
+    return sorted(tagged, key=lambda e: e["role"] != FileRole.DATA)
+
+
+def _source_files(path: Path, size: int) -> list[dict[str, Any]]:
+    """The record's files for a registered server-side ``path``: the data file, and the
+    Merlin ``.hdr`` the reader pairs with it (same stem, same folder, a regular file), or the
+    ``.mib`` when ``path`` is that ``.hdr``. Blocks (stat)."""
+
+    def entry(p: Path, role: FileRole, n: int | None = None) -> dict[str, Any]:
+        n = p.stat().st_size if n is None else n
+        return {"name": p.name, "size": n, "sha256": None, "path": str(p), "role": role.value}
+
+    data = entry(path, FileRole.DATA, size)
+    if not path.is_file():
+        return [data]
+    if path.suffix.lower() == ".hdr":
+        mibs = [path.with_suffix(s) for s in (".mib", ".MIB")]
+        mib = next((m for m in mibs if m.is_file() and not m.is_symlink()), None)
+        if mib is None:
+            return [data]  # the probe says which .mib it expects
+        if header_name_for(mib.name, [path.name]) == path.name:
+            return [entry(mib, FileRole.DATA), entry(path, FileRole.HEADER, size)]
+        return [data]
+    siblings = [path.with_suffix(s).name for s in (".hdr", ".HDR")]
+    present = [n for n in siblings if (path.parent / n).is_file()]
+    header = header_name_for(path.name, present)
+    if header is None or (path.parent / header).is_symlink():
+        return [data]
+    return [data, entry(path.parent / header, FileRole.HEADER)]
 
 
 def _resolve_source(state: ServiceState, raw: str) -> tuple[Path, int]:
@@ -402,9 +482,10 @@ async def create_dataset(
     _check_data_hints(body.metadata)
     if body.source is not None:
         path, size = await off_loop(_resolve_source, state, body.source.path)
-        files = [{"name": path.name, "size": size, "sha256": None, "path": str(path)}]
+        files = await off_loop(_source_files, path, size)
         async with state.quota_lock:
-            await _check_quotas(state, user, [("source.path", path.name, size)])
+            sizes = [("source.path", f["name"], int(f["size"])) for f in files]
+            await _check_quotas(state, user, sizes)
             dataset = await off_loop(
                 state.store.create_dataset, user, body.name, files, body.metadata
             )
@@ -412,6 +493,7 @@ async def create_dataset(
         state.spawn(state.verify(dataset.id))
         uploads: list[Upload] = []
     else:
+        roles = _assign_roles(body)
         async with state.quota_lock:
             sizes = [(f"files.{i}.size", f.name, f.size) for i, f in enumerate(body.files)]
             await _check_quotas(state, user, sizes)
@@ -424,10 +506,20 @@ async def create_dataset(
                     slug="insufficient-storage",
                 )
             folder = state.layout.datasets / secrets.token_hex(16)
-            files = [
-                {"name": f.name, "size": f.size, "sha256": f.sha256, "path": str(folder / f.name)}
-                for f in body.files
-            ]
+            # Each file keeps its declared name in the dataset's own folder: the readers find a
+            # header beside its data file by that name, and never look outside the folder.
+            files = _with_roles(
+                [
+                    {
+                        "name": f.name,
+                        "size": f.size,
+                        "sha256": f.sha256,
+                        "path": str(folder / f.name),
+                    }
+                    for f in body.files
+                ],
+                roles,
+            )
             dataset = await off_loop(
                 state.store.create_dataset, user, body.name, files, body.metadata
             )

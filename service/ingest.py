@@ -12,6 +12,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from icgd_core.io.fileset import data_file, read_files
 from service.probe_runner import ProbeLimits, probe_limits, run_probe
 from service.settings import Settings
 from worker.store import Dataset, DatasetStatus, JobStore
@@ -44,6 +45,10 @@ def sha256_file(path: Path, length: int | None = None) -> str:
     return digest.hexdigest()
 
 
+def _read_files(dataset: Dataset) -> list[Mapping[str, Any]]:
+    return read_files(dataset.files) if dataset.files else []
+
+
 def data_config_of(metadata: Mapping[str, Any]):
     """The ``DataConfig`` a dataset is probed with: ``metadata["data"]`` or the defaults."""
     from icgd_core.config import DataConfig
@@ -53,8 +58,9 @@ def data_config_of(metadata: Mapping[str, Any]):
 
 def probe_limits_for(dataset: Dataset, settings: Settings | None = None) -> ProbeLimits:
     """The probe child's limits for ``dataset``: from ``settings`` when given,
-    else the defaults; the CPU time scales with the stored size of its first file."""
-    size = int(dataset.files[0].get("size") or 0) if dataset.files else 0
+    else the defaults; the CPU time scales with the stored size of the files the readers
+    open (the data file and its header; companions are never read)."""
+    size = sum(int(e.get("size") or 0) for e in _read_files(dataset))
     if settings is None:
         return probe_limits(size)
     return probe_limits(
@@ -68,18 +74,22 @@ def probe_limits_for(dataset: Dataset, settings: Settings | None = None) -> Prob
 def probe_dataset(
     dataset: Dataset, limits: ProbeLimits | None = None
 ) -> tuple[dict[str, Any] | None, str | None]:
-    """Probe the dataset's first file and scan its values in a bounded child process
-    (:mod:`service.probe_runner`): ``(info, None)`` or ``(None, reason)``. Blocks."""
+    """Probe the dataset's data file (whatever its place in ``files``; its header is found
+    beside it) and scan its values in a bounded child process (:mod:`service.probe_runner`),
+    which first checks that the readers open only the dataset's own files:
+    ``(info, None)`` or ``(None, reason)``. Blocks."""
     if not dataset.files:
         return None, "the dataset has no files"
-    entry = dataset.files[0]
+    entry = data_file(dataset.files)
     try:
         data = data_config_of(dataset.metadata)
     except ValueError as exc:
         return None, f"metadata.data: {exc}"
     if limits is None:
         limits = probe_limits_for(dataset)
-    outcome = run_probe(entry["path"], entry["name"], data, values=True, limits=limits)
+    outcome = run_probe(
+        entry["path"], entry["name"], data, values=True, limits=limits, files=dataset.files
+    )
     if outcome.info is None:
         return None, outcome.reason
     out = dict(outcome.info)

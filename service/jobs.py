@@ -16,6 +16,7 @@ from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from icgd_core.config import ConfigError, DataConfig, ReconstructionConfig, check_geometry
+from icgd_core.io.fileset import data_file
 from icgd_core.memory import check_job_memory, default_memory_limit_bytes
 from service.deps import CurrentUser, off_loop
 from service.ingest import data_config_of
@@ -211,14 +212,16 @@ def _dataset_info(dataset: Dataset, data: DataConfig, settings: Settings) -> dic
     info = dataset.info or {}
     if info.get("data") == data.model_dump(mode="json"):
         return info
-    entry = dataset.files[0]
+    entry = data_file(dataset.files)
     limits = probe_limits(
         int(entry.get("size") or 0),
         cpu_s=min(settings.probe_cpu_s or _REPROBE_CPU_S, _REPROBE_CPU_S),
         memory_bytes=settings.probe_memory_bytes,
         wall_s=settings.probe_wall_s,
     )
-    outcome = run_probe(entry["path"], entry["name"], data, values=False, limits=limits)
+    outcome = run_probe(
+        entry["path"], entry["name"], data, values=False, limits=limits, files=dataset.files
+    )
     if outcome.info is None:
         raise _data_problem(outcome.reason or f"{entry['name']} cannot be read as config.data says")
     return outcome.info
@@ -230,8 +233,8 @@ def _check_job(
     """Geometry and memory of ``config`` on the probed dataset; a 422 naming the field."""
     if info.get("scan_shape") is None:
         raise _data_problem(
-            f"{dataset.files[0]['name']} is a stack of {info.get('n_frames')} frames without a "
-            "scan shape: set data.scan_shape to (Ny, Nx) of the acquisition",
+            f"{data_file(dataset.files)['name']} is a stack of {info.get('n_frames')} frames "
+            "without a scan shape: set data.scan_shape to (Ny, Nx) of the acquisition",
             "scan_shape",
             kind="missing",
         )

@@ -19,6 +19,7 @@ import resource
 import signal
 import subprocess
 import sys
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -145,17 +146,29 @@ def run_probe(
     *,
     values: bool,
     limits: ProbeLimits,
+    files: Sequence[Mapping[str, Any]] | None = None,
 ) -> ProbeOutcome:
     """Probe ``path`` as ``data`` (a ``DataConfig``) says and, with ``values``, scan every value,
     in a bounded child; messages name the file ``name`` (as the user knows it), never the
-    server path. Blocks until the child ends or is killed."""
-    request = {
+    server path. ``files`` (the dataset record's entries ``{name, path, role}``, ``path``
+    among them) are checked first in the child (``icgd_core.io.fileset.check_fileset``: the
+    reader opens no file but the dataset's data file and its header), and their paths are
+    replaced by their names in messages too. Blocks until the child ends or is killed."""
+    request: dict[str, Any] = {
         "path": str(path),
         "data": data.model_dump(mode="json"),
         "values": bool(values),
         "cpu_s": limits.cpu_s,
         "memory_bytes": limits.memory_bytes,
     }
+    names = {str(path): name}
+    if files:
+        request["files"] = [
+            {"name": str(e["name"]), "path": str(e["path"]), "role": e.get("role")}
+            for e in files
+            if e.get("path")
+        ]
+        names.update({f["path"]: f["name"] for f in request["files"]})
     try:
         done = subprocess.run(
             _child_command(),
@@ -179,7 +192,9 @@ def run_probe(
     if answer.get("memory"):
         return ProbeOutcome(None, _memory_reason(name, limits))
     message = str(answer.get("reason") or "the file cannot be read")
-    return ProbeOutcome(None, message.replace(str(path), name))
+    for server_path in sorted(names, key=len, reverse=True):
+        message = message.replace(server_path, names[server_path])
+    return ProbeOutcome(None, message)
 
 
 def _answer(stdout: bytes) -> dict[str, Any] | None:
@@ -215,11 +230,13 @@ def _jsonable(value: Any) -> Any:
 
 def _probe(request: dict[str, Any]) -> dict[str, Any]:
     from icgd_core.config import DataConfig
-    from icgd_core.io import DatasetError, check_values, probe_file
+    from icgd_core.io import DatasetError, check_fileset, check_values, probe_file
 
     path = request["path"]
     try:
         data = DataConfig.model_validate(request["data"])
+        if request.get("files"):
+            check_fileset(request["files"], data)
         info = probe_file(path, data)
         if request.get("values"):
             check_values(path, data)

@@ -41,7 +41,7 @@ import pydantic
 from icgd_core.calibration import CalibrationError
 from icgd_core.checkpoint import Checkpoint
 from icgd_core.config import ConfigError, ReconstructionConfig, check_geometry
-from icgd_core.io import DatasetError, load_dataset, probe_file
+from icgd_core.io import DatasetError, check_fileset, data_file, load_dataset, probe_file
 from icgd_core.memory import check_job_memory, default_memory_limit_bytes
 from icgd_core.results import write_results
 from icgd_core.workflow import ReconstructionStopped, Stage, reconstruct, stage_plan
@@ -140,6 +140,28 @@ def _takes_on_block() -> bool:
         return False
 
 
+def _data_entry(record: Any, dataset_id: str) -> dict[str, Any]:
+    """The data file of a dataset record (whatever its place in `files`), with a path."""
+    entry = None
+    if record is not None and record.files:
+        try:
+            entry = data_file(record.files)
+        except DatasetError:
+            entry = None
+    if entry is None or not entry.get("path"):
+        raise DatasetError(f"dataset {dataset_id} has no data file on the server; upload it again")
+    return dict(entry)
+
+
+def _named(message: str, entry: dict[str, Any], files: list[dict[str, Any]] | None) -> str:
+    """`message` with the server path of every file of the dataset replaced by its name."""
+    names = {str(entry["path"]): str(entry.get("name") or Path(entry["path"]).name)}
+    names.update({str(e["path"]): str(e["name"]) for e in files or () if e.get("path")})
+    for path in sorted(names, key=len, reverse=True):
+        message = message.replace(path, names[path])
+    return message
+
+
 class _Heartbeater:
     """Renews the lease and stores new progress every `interval`, in a daemon thread."""
 
@@ -225,10 +247,32 @@ class _Job:
         return ChildExit.STOPPED if action == "release" else ChildExit.SETTLED
 
     def _write(self, result: Any, attrs: dict[str, Any]) -> str:
+        """Results store (with the precision analysis), then plots and report.html (best
+        effort: a failed plot or report is logged, the results stand)."""
+        from worker.report import analyse_precision, write_report
+
+        if self.tracker is not None:
+            self.tracker.set_message("analysing the result")
+        precision = analyse_precision(result)
         if self.tracker is not None:
             self.tracker.set_message("writing results")
-        path = write_results(result, self.results_path, attrs=attrs)
-        write_previews(result, self.dir / "previews")
+        path = write_results(
+            result,
+            self.results_path,
+            attrs={**attrs, "precision": precision.summary()},
+            analysis=precision.arrays(),
+        )
+        plots: dict[str, Path] = {}
+        try:
+            plots = write_previews(result, self.dir / "previews")
+        except Exception:
+            _log.exception("job %s: previews not written", self.spec.job_id)
+        try:
+            write_report(
+                result, self.dir / "report.html", attrs=attrs, plots=plots, precision=precision
+            )
+        except Exception:
+            _log.exception("job %s: report not written", self.spec.job_id)
         return str(path)
 
     def fail(self, kind: ErrorKind, detail: str) -> ChildExit:
@@ -282,18 +326,15 @@ class _Job:
         self.heart.start()
         self.dir.mkdir(parents=True, exist_ok=True)
         record = self.store.get_dataset(job.dataset_id)
-        if record is None or not record.files or not record.files[0].get("path"):
-            raise DatasetError(
-                f"dataset {job.dataset_id} has no file on the server; upload it again"
-            )
+        entry = _data_entry(record, job.dataset_id)
         try:
-            dataset = self._load(record.files[0], config)
+            dataset = self._load(entry, config, record.files)
         except (_Cancelled, _Stop) as cause:  # while loading: nothing to save
             return self._stopped(cause, None, {})
         attrs = {
             "job_id": job.id,
             "dataset_id": job.dataset_id,
-            "dataset_sha256": dataset.sha256 or record.files[0].get("sha256"),
+            "dataset_sha256": dataset.sha256 or entry.get("sha256"),
             "attempt": job.attempt,
             "labels": job.labels,
         }
@@ -321,12 +362,21 @@ class _Job:
         self.tracker.complete()
         return self._settle("finish", path)
 
-    def _load(self, entry: dict[str, Any], config: ReconstructionConfig) -> Any:
-        """Probe the file, check geometry and memory, then load it block by block; a file
-        that no reader can parse is a `DatasetError` naming it (the traceback is logged)."""
+    def _load(
+        self,
+        entry: dict[str, Any],
+        config: ReconstructionConfig,
+        files: list[dict[str, Any]] | None = None,
+    ) -> Any:
+        """Check the dataset's files (`check_fileset`: the reader opens the data file `entry`
+        and its declared header, nothing else), probe the data file, check geometry and memory,
+        then load it block by block; a file that no reader can parse is a `DatasetError`
+        naming it (the traceback is logged). Messages name the files as the user does."""
         path = entry["path"]
         name = str(entry.get("name") or Path(path).name)
         try:
+            if files:
+                check_fileset(files, config.data)
             info = probe_file(path, config.data)
             if info.scan_shape is not None:
                 check_geometry(config, info.pattern_shape, info.scan_shape)
@@ -344,14 +394,14 @@ class _Job:
                 return load_dataset(path, config.data, config.experiment)
             return load_dataset(path, config.data, config.experiment, on_block=self._on_block)
         except DatasetError as exc:  # name the file as the user knows it, not the server path
-            raise DatasetError(str(exc).replace(str(path), name)) from exc
+            raise DatasetError(_named(str(exc), entry, files)) from exc
         except (ConfigError, _Cancelled, _Stop, _LeaseLost, MemoryError):
             raise
         except _UNREADABLE as exc:
             _log.warning("job %s: %s cannot be read", self.spec.job_id, path, exc_info=exc)
             raise DatasetError(
                 f"{name}: the file cannot be read as config.data says "
-                f"({str(exc).replace(str(path), name)}); check data.format and "
+                f"({_named(str(exc), entry, files)}); check data.format and "
                 "data.dataset_path, or re-save the file and upload it again"
             ) from exc
 

@@ -14,6 +14,7 @@ is refused; ``data.detector_transform`` reorients every frame on load, before cr
 
 from icgd_core.config import AxisOrder, DetectorTransform
 from icgd_core.io.errors import DatasetError
+from icgd_core.io.fileset import FileRole, FileSetError, assign_roles, check_fileset, data_file
 from icgd_core.io.hdf5 import write_simulation_h5
 from icgd_core.io.layout import apply_detector_transform
 from icgd_core.io.load import Dataset, check_values, dataset_from_simulation, load_dataset
@@ -28,8 +29,13 @@ __all__ = [
     "DatasetError",
     "DatasetInfo",
     "DetectorTransform",
+    "FileRole",
+    "FileSetError",
     "apply_detector_transform",
+    "assign_roles",
+    "check_fileset",
     "check_values",
+    "data_file",
     "dataset_from_simulation",
     "detect_format",
     "load_dataset",

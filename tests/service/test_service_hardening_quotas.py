@@ -11,8 +11,14 @@ from _service_testkit import live_server
 
 
 def _files(*sizes: int) -> list[dict]:
+    """The first file holds the data, the others travel with it (companions)."""
     return [
-        {"name": f"f{i}.bin", "size": size, "sha256": hashlib.sha256(b"").hexdigest()}
+        {
+            "name": f"f{i}.bin",
+            "size": size,
+            "sha256": hashlib.sha256(b"").hexdigest(),
+            "role": "data" if i == 0 else "companion",
+        }
         for i, size in enumerate(sizes)
     ]
 

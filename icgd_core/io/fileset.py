@@ -1,0 +1,343 @@
+"""Datasets made of several files: the role of each file, and the checks that keep a reader
+inside the dataset's own files.
+
+A dataset is a set of files in one folder, each with a role:
+
+- ``data``: the file the readers open (HDF5/EMD, .npy, zarr, Merlin .mib). Every format holds
+  its patterns in one file, so a dataset has exactly one.
+- ``header``: a file the data file's reader finds beside it by name and reads too. Today: the
+  Merlin acquisition header, ``<stem>.hdr`` (or ``.HDR``) beside ``<stem>.mib``, exactly the
+  name :func:`icgd_core.io.mib.paired_files` looks for in the same folder.
+- ``companion``: a file kept with the dataset that no reader opens (a second acquisition, a
+  note, a reference image). Only the uploader gives this role; it is never inferred.
+
+:func:`assign_roles` gives every declared file its role from the uploader's roles and the
+names (before a byte is uploaded); a file that would play no role, two data files, a header
+that its data file's reader would not pair, or a companion the reader *would* read, is a
+:class:`FileSetError` naming the file. :func:`check_fileset` checks the bytes once they are
+there (the header is a Merlin header, the data file's reader pairs exactly the declared header
+and nothing else), so that nothing outside the dataset's declared files is ever read.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Mapping, Sequence
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from icgd_core.config import DataConfig, DataFormat
+from icgd_core.io.errors import DatasetError
+
+__all__ = [
+    "DATA_SUFFIXES",
+    "FileRole",
+    "FileSetError",
+    "assign_roles",
+    "check_fileset",
+    "data_file",
+    "header_name_for",
+    "read_files",
+]
+
+DATA_SUFFIXES = {
+    ".h5": DataFormat.HDF5,
+    ".hdf5": DataFormat.HDF5,
+    ".hdf": DataFormat.HDF5,
+    ".emd": DataFormat.HDF5,
+    ".nxs": DataFormat.HDF5,
+    ".npy": DataFormat.NPY,
+    ".zarr": DataFormat.ZARR,
+    ".mib": DataFormat.MIB,
+}
+"""File name suffixes (lower-case) that name a data file, and the format they suggest."""
+_HEADER_SUFFIX = ".hdr"
+# The suffixes `icgd_core.io.mib._beside` tries, in its order: the pairing is by exact name.
+_HEADER_SPELLINGS = (".hdr", ".HDR")
+_MIB_SPELLINGS = (".mib", ".MIB")
+_HDR_MAGIC = b"HDR"
+_MAX_DATA_FILES = 1  # every format holds its patterns in one file
+
+
+class FileRole(enum.StrEnum):
+    """What one file of a dataset is for."""
+
+    DATA = "data"
+    HEADER = "header"
+    COMPANION = "companion"
+
+
+class FileSetError(ValueError):
+    """A declared set of files whose roles do not work out; ``index`` is the file's position
+    in the declaration, ``field`` the field to change (``name`` or ``role``)."""
+
+    def __init__(self, message: str, *, index: int, field: str = "role") -> None:
+        super().__init__(message)
+        self.index = index
+        self.field = field
+
+
+def _suffix(name: str) -> str:
+    return PurePosixPath(name).suffix
+
+
+def _stem_with(name: str, suffix: str) -> str:
+    return str(PurePosixPath(name).with_suffix(suffix))
+
+
+def _is_header_name(name: str) -> bool:
+    return _suffix(name).lower() == _HEADER_SUFFIX
+
+
+def _data_format_by_name(name: str) -> DataFormat | None:
+    return DATA_SUFFIXES.get(_suffix(name).lower())
+
+
+def _may_be_mib(name: str, data_format: DataFormat) -> bool:
+    """Whether the reader may open ``name`` as a Merlin .mib (and so pair a .hdr with it)."""
+    if data_format is not DataFormat.AUTO:
+        return data_format is DataFormat.MIB
+    by_name = _data_format_by_name(name)
+    return by_name is None or by_name is DataFormat.MIB  # unknown names: the content decides
+
+
+def header_name_for(data_name: str, names: Sequence[str]) -> str | None:
+    """The name among ``names`` that the Merlin reader pairs with ``data_name`` as its .hdr
+    (``<stem>.hdr``, else ``<stem>.HDR``: the names it looks for in the same folder)."""
+    present = set(names)
+    for suffix in _HEADER_SPELLINGS:
+        candidate = _stem_with(data_name, suffix)
+        if candidate != data_name and candidate in present:
+            return candidate
+    return None
+
+
+def _format_of(value: DataFormat | str | None) -> DataFormat:
+    return DataFormat(value) if value else DataFormat.AUTO
+
+
+def assign_roles(
+    names: Sequence[str],
+    roles: Sequence[FileRole | str | None] | None = None,
+    *,
+    data_format: DataFormat | str | None = None,
+) -> list[FileRole]:
+    """The role of each of the files ``names`` (in order), from the ``roles`` the uploader gave
+    (``None`` where not given) and the names; ``data_format`` is ``metadata.data.format``.
+
+    Inferred: an HDF5/EMD/npy/zarr/mib name is the data file (a lone file is, whatever its
+    name); the ``.hdr`` the data file's reader pairs with it (same stem, same folder) is its
+    header. Refused (:class:`FileSetError` naming the file): no data file, more than one, a
+    header no reader would read, a companion the reader would read as the header, a file with
+    no role, names that differ only in case (the pairing is by exact name)."""
+    n = len(names)
+    given = [None if r is None else FileRole(r) for r in (roles or [None] * n)]
+    if len(given) != n:
+        raise ValueError("give one role (or None) per file")
+    fmt = _format_of(data_format)
+    folded: dict[str, int] = {}
+    for i, name in enumerate(names):
+        j = folded.setdefault(name.lower(), i)
+        if j != i:
+            raise FileSetError(
+                f"{name!r} and {names[j]!r} differ only in case; a header is paired with its "
+                "data file by exact name, so this is ambiguous: rename one of them",
+                index=i,
+                field="name",
+            )
+    data = _pick_data(names, given)
+    data_name = names[data]
+    if _is_header_name(data_name):
+        mib = _stem_with(data_name, ".mib")
+        raise FileSetError(
+            f"{data_name!r} is a Merlin acquisition header, not a data file: its frames are in "
+            f"{mib!r}; upload that file in the same dataset (it is the data file, the .hdr its "
+            "header)",
+            index=data,
+        )
+    partner = header_name_for(data_name, names) if _may_be_mib(data_name, fmt) else None
+    out: list[FileRole] = []
+    for i, (name, role) in enumerate(zip(names, given, strict=True)):
+        if i == data:
+            out.append(FileRole.DATA)
+        elif name == partner:
+            if role is FileRole.COMPANION:
+                raise FileSetError(
+                    f"{name!r} lies beside the data file {data_name!r} with the same stem, so "
+                    "the Merlin reader reads it as its acquisition header: give it role "
+                    "'header', or rename it if it belongs to another acquisition",
+                    index=i,
+                )
+            out.append(FileRole.HEADER)
+        elif role is FileRole.COMPANION:
+            out.append(FileRole.COMPANION)
+        elif role is FileRole.HEADER:
+            raise FileSetError(
+                f"{name!r} is declared the header, but no reader would read it: "
+                + _header_hint(data_name, fmt),
+                index=i,
+            )
+        else:
+            raise FileSetError(
+                f"{name!r} plays no role in this dataset: {_no_role_hint(name, data_name, fmt)}; "
+                "remove it, or declare it with role 'companion' to keep it with the dataset "
+                "(no reader opens a companion)",
+                index=i,
+            )
+    return out
+
+
+def _header_hint(data_name: str, fmt: DataFormat) -> str:
+    if not _may_be_mib(data_name, fmt):
+        return f"only a Merlin .mib has a header, and the data file {data_name!r} is not one"
+    return (
+        f"the header of {data_name!r} must be named {_stem_with(data_name, '.hdr')!r} (same "
+        "stem, in the same dataset)"
+    )
+
+
+def _no_role_hint(name: str, data_name: str, fmt: DataFormat) -> str:
+    if _is_header_name(name):
+        mibs = " or ".join(repr(_stem_with(name, s)) for s in _MIB_SPELLINGS)
+        if not _may_be_mib(data_name, fmt):
+            return (
+                f"it is a Merlin .hdr, but the data file {data_name!r} is not a Merlin .mib "
+                "(a .hdr is read only beside its .mib)"
+            )
+        return (
+            f"it is a Merlin .hdr, but the data file is {data_name!r}; a .hdr is read only "
+            f"beside the .mib of the same stem ({mibs})"
+        )
+    if _data_format_by_name(name) is not None:
+        return (
+            f"it is a second data file besides {data_name!r}, and a dataset is read from one "
+            "data file"
+        )
+    return f"it is neither the data file ({data_name!r}) nor its header"
+
+
+def _pick_data(names: Sequence[str], given: Sequence[FileRole | None]) -> int:
+    explicit = [i for i, r in enumerate(given) if r is FileRole.DATA]
+    if len(explicit) > _MAX_DATA_FILES:
+        first, second = (names[i] for i in explicit[:2])
+        raise FileSetError(
+            f"{second!r} is declared a data file, and so is {first!r}; a dataset is read from "
+            "exactly one data file: give the others role 'companion', or upload them as "
+            "separate datasets",
+            index=explicit[1],
+        )
+    if explicit:
+        return explicit[0]
+    open_ = [i for i, r in enumerate(given) if r is None]
+    if len(names) == 1 and open_:
+        return 0  # a lone file is the data file, whatever its name (data.format may say)
+    candidates = [i for i in open_ if _data_format_by_name(names[i]) is not None]
+    if len(candidates) > _MAX_DATA_FILES:
+        first, second = (names[i] for i in candidates[:2])
+        raise FileSetError(
+            f"{first!r} and {second!r} are both data files by their names; a dataset is read "
+            "from exactly one: give the one holding the patterns role 'data' and the others "
+            "role 'companion', or upload them as separate datasets",
+            index=candidates[1],
+        )
+    if candidates:
+        return candidates[0]
+    unnamed = [i for i in open_ if not _is_header_name(names[i])]
+    if len(unnamed) == 1:
+        return unnamed[0]  # the one file that is neither a header nor a companion
+    index = open_[0] if open_ else 0
+    if open_ and _is_header_name(names[index]):
+        name = names[index]
+        mib = _stem_with(name, ".mib")
+        raise FileSetError(
+            f"{name!r} is a Merlin acquisition header; its frames are in {mib!r} (same stem), "
+            "which this dataset does not declare: add the .mib to the files",
+            index=index,
+        )
+    raise FileSetError(
+        "no file is the data file: none is HDF5/EMD (.h5, .emd, ...), .npy, zarr or Merlin "
+        ".mib by its name; give the file that holds the patterns role 'data'",
+        index=index,
+    )
+
+
+def data_file(files: Sequence[Mapping[str, Any]]) -> Mapping[str, Any]:
+    """The entry of the data file among a dataset record's ``files``: the one with role
+    ``data``, else (a record written before roles existed) the first."""
+    if not files:
+        raise DatasetError("the dataset has no files; upload them again")
+    for entry in files:
+        if entry.get("role") == FileRole.DATA:
+            return entry
+    if any(entry.get("role") for entry in files):
+        raise DatasetError("the dataset has no data file; create it again")
+    return files[0]
+
+
+def read_files(files: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    """The entries the readers open: the data file and its header (not the companions)."""
+    roles = [entry.get("role") for entry in files]
+    if not any(roles):
+        return [data_file(files)]
+    return [e for e in files if e.get("role") in (FileRole.DATA, FileRole.HEADER)]
+
+
+def _same(a: str | Path, b: str | Path) -> bool:
+    return Path(a).resolve() == Path(b).resolve()
+
+
+def check_fileset(files: Sequence[Mapping[str, Any]], data: DataConfig) -> None:
+    """Check the files of a dataset (record entries ``{name, path, role}``) before a reader
+    opens them: each header holds a Merlin acquisition header, and the data file's reader
+    pairs exactly its declared header (none when none is declared) and no other file, so that
+    nothing outside the dataset's files is read. A record without roles (written before
+    roles existed) is left as it is. Messages name the files as the uploader does; raises
+    :class:`DatasetError`."""
+    if not any(entry.get("role") for entry in files):
+        return
+    from icgd_core.io.mib import paired_files
+    from icgd_core.io.probe_file import detect_format
+
+    entry = data_file(files)
+    name, path = str(entry["name"]), str(entry["path"])
+    headers = [e for e in files if e.get("role") == FileRole.HEADER]
+    for header in headers:
+        try:
+            with open(header["path"], "rb") as fh:
+                head = fh.read(len(_HDR_MAGIC))
+        except OSError as exc:
+            raise DatasetError(
+                f"{header['name']!r}: the header cannot be read ({exc.strerror}); upload it again",
+                path=header["name"],
+            ) from exc
+        if head != _HDR_MAGIC:
+            raise DatasetError(
+                f"{header['name']!r} does not start with 'HDR' (found {head!r}): it is not a "
+                f"Merlin acquisition header, so it cannot be the header of {name!r}; remove it, "
+                "or declare it with role 'companion'",
+                path=header["name"],
+            )
+    fmt = data.format
+    if fmt is DataFormat.AUTO:
+        try:
+            fmt = detect_format(path)
+        except DatasetError:
+            fmt = DataFormat.AUTO  # the probe names what is wrong with the data file itself
+    paired = None
+    if fmt is DataFormat.MIB:
+        _, paired = paired_files(path)
+    if paired is not None and not any(_same(paired, e["path"]) for e in headers):
+        raise DatasetError(
+            f"{name!r}: the Merlin reader would read {paired.name!r} beside it as its header, "
+            "which is not a header of this dataset; declare it with role 'header'",
+            path=name,
+        )
+    for header in headers:
+        if paired is None or not _same(paired, header["path"]):
+            what = "is not a Merlin .mib" if fmt is not DataFormat.MIB else "pairs no header"
+            raise DatasetError(
+                f"{header['name']!r} is declared the header of {name!r}, but {name!r} {what} "
+                f"(format {fmt.value} by its content), so the header would never be read; "
+                "remove it, or declare it with role 'companion'",
+                path=header["name"],
+            )
