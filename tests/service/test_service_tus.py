@@ -3,7 +3,9 @@ tuspy client, and every way a chunk can be refused without losing the bytes befo
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
+import os
 import socket
 import threading
 import time
@@ -179,17 +181,37 @@ def _raw_partial_patch(
         time.sleep(0.3)
 
 
+def _writer_holds(part) -> bool:
+    """Whether a request holds the part file's writer lock (the server's flock)."""
+    fd = os.open(part, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)  # closing drops our lock, if we got it
+    return False
+
+
+def _until(what: str, predicate, timeout_s: float = 120.0) -> None:
+    """Poll ``predicate``; ``timeout_s`` is a hang guard, not a timing assertion."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.01)
+
+
 def test_client_disconnect_keeps_the_bytes_received(live):
     data = _blob(2_000_000)
     with live.client() as c:
         doc = declare(c, {"a.bin": data})
         url = doc["files"][0]["upload_url"]
         _raw_partial_patch(url, 0, len(data), data[:1_234_567])
-        deadline = time.monotonic() + 10
-        while (offset := head_offset(c, url)) == 0 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert offset == 1_234_567  # all that arrived, durably, and nothing more
         part = next((live.storage / "uploads").iterdir())
+        _until("the cut-off request to end", lambda: not _writer_holds(part))
+        _until("the offset to move", lambda: head_offset(c, url) != 0)
+        offset = head_offset(c, url)
+        assert offset == 1_234_567  # all that arrived, durably, and nothing more
         assert part.read_bytes() == data[:offset]
         # with a checksum, an unfinished chunk cannot be verified: nothing is kept
         _raw_partial_patch(
@@ -199,10 +221,17 @@ def test_client_disconnect_keeps_the_bytes_received(live):
             data[offset : offset + 1000],
             {"Upload-Checksum": checksum(data[offset:])},
         )
-        time.sleep(0.3)
+        _until("the cut-off request to end", lambda: not _writer_holds(part))
         assert head_offset(c, url) == offset
-        r = patch(c, url, offset, data[offset:], checksum(data[offset:]))
-        assert r.status_code == 204
+        # as a client would: while the server still winds the cut-off request down it
+        # answers 409 (another request is writing); then the offset is unchanged
+        answers = []
+        _until(
+            "the upload to take the rest",
+            lambda: answers.append(patch(c, url, offset, data[offset:], checksum(data[offset:])))
+            or answers[-1].status_code != 409,
+        )
+        assert answers[-1].status_code == 204, answers[-1].text
         assert wait_dataset(c, doc["id"])["files"][0]["complete"]
     stored = next((live.storage / "datasets").rglob("a.bin"))
     assert hashlib.sha256(stored.read_bytes()).hexdigest() == hashlib.sha256(data).hexdigest()
@@ -212,12 +241,12 @@ def test_concurrent_patches_cannot_both_win(live):
     data = _blob(400_000)
     with live.client() as c:
         url = declare(c, {"a.bin": data})["files"][0]["upload_url"]
-        started = threading.Event()
+        started, release = threading.Event(), threading.Event()
 
         def slow():
             yield data[:100_000]
             started.set()
-            time.sleep(0.8)
+            assert release.wait(120)  # held open until the second PATCH has its answer
             yield data[100_000:200_000]
 
         results = {}
@@ -228,9 +257,11 @@ def test_concurrent_patches_cannot_both_win(live):
 
         t = threading.Thread(target=first)
         t.start()
-        assert started.wait(5)
-        time.sleep(0.1)
+        assert started.wait(120)
+        part = next((live.storage / "uploads").iterdir())
+        _until("the first PATCH to hold the upload", lambda: _writer_holds(part))
         second = patch(c, url, 0, data[:50_000])
+        release.set()
         t.join()
         assert results["first"] == 204
         assert second.status_code == 409
