@@ -21,6 +21,7 @@ from icgd_core.physics import (
 __all__ = [
     "AberrationsConfig",
     "AffineConfig",
+    "AnalysisConfig",
     "AxisOrder",
     "CalibrationConfig",
     "CalibrationMethod",
@@ -410,6 +411,36 @@ class HPFConfig(_Strict):
     """Power above this multiple of its radial bin's mean marks a Bragg peak; (1, 1000]."""
 
 
+_SPECIES = Annotated[str, Field(min_length=1, max_length=16, pattern=r"^[A-Za-z0-9_+-]+$")]
+
+
+class AnalysisConfig(_Strict):
+    """Precision analysis of the final phase (paper Fig. 8): Gaussian fits of the atom
+    columns, bond lengths and angles by species pair, displacements from a fitted lattice.
+    It runs after a completed job where the phase is atom-resolved and declines with the
+    reason otherwise; the defaults are MoS2's."""
+
+    enabled: bool = True
+    """Analyse the final phase and store the result with the job (``analysis/…``, report)."""
+    species: tuple[_SPECIES, _SPECIES] = ("Mo", "S2")
+    """The two column species, brighter first; bonds run from the first to the second."""
+    min_separation_A: Annotated[float, Field(gt=0, le=100)] = 1.2
+    """Closest two columns may be, Å (MoS2 columns are 1.82 Å apart); (0, 100]."""
+    max_bond_A: Annotated[float, Field(gt=0, le=100)] = 2.5
+    """Longest bond counted, Å (MoS2: nearest Mo–S2 1.82 Å, next 3.65 Å); (0, 100]."""
+    fit_window_A: Annotated[float, Field(gt=0, le=20)] = 1.0
+    """Radius of the fit window around each column, Å (≈ 2.5 σ of a MoS2 column); (0, 20]."""
+    max_region_A: Annotated[float, Field(ge=6, le=10000)] = 64.0
+    """Side of the analysed box at the scan's centre, at most, Å (bounds the worker's time);
+    [6, 10000]."""
+
+    @model_validator(mode="after")
+    def _distinct(self) -> Self:
+        if self.species[0] == self.species[1]:
+            raise ValueError(f"analysis.species: give two different labels, got {self.species}")
+        return self
+
+
 class ReconstructionConfig(_Strict):
     """Everything a reconstruction needs besides the data."""
 
@@ -433,6 +464,8 @@ class ReconstructionConfig(_Strict):
     """LPF constraint."""
     hpf: HPFConfig = HPFConfig()
     """HPF constraint."""
+    analysis: AnalysisConfig = AnalysisConfig()
+    """Precision analysis of the result."""
     mode: Mode = Mode.ICGD
     """``icgd`` (the protocol), ``gd`` (conventional GD in stages 2–3) or ``none`` (fixed)."""
     seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 0

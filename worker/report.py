@@ -27,8 +27,9 @@ from typing import Any
 
 import numpy as np
 
+from icgd_core.config import AnalysisConfig, ReconstructionConfig
+
 __all__ = [
-    "MAX_ANALYSIS_SIDE_A",
     "MAX_PIXEL_A",
     "MIN_ANALYSIS_SIDE_A",
     "PrecisionOutcome",
@@ -43,9 +44,6 @@ MAX_PIXEL_A = 0.5
 window of radius 1 Å then holds ≥ 12 pixels)."""
 MIN_ANALYSIS_SIDE_A = 6.0
 """The scanned region must be at least this wide on both axes (a few unit cells)."""
-MAX_ANALYSIS_SIDE_A = 64.0
-"""A larger scanned region is analysed in its central box of this side (the fit time grows
-with the number of columns; ``icgd analyze`` can do the rest)."""
 _MARGIN_A = 2.0  # phase kept around the region, so edge columns have their neighbours
 
 
@@ -114,21 +112,43 @@ def _declined(reason: str, **region: Any) -> PrecisionOutcome:
     return PrecisionOutcome(status="declined", reason=reason, **region)
 
 
-def analysis_region(result: Any) -> tuple[np.ndarray, np.ndarray]:
+def analysis_config(result: Any) -> AnalysisConfig:
+    """The ``analysis`` section of the config `result` was run with (the defaults for a result
+    that carries none)."""
+    text = getattr(result, "config_json", None)
+    try:
+        return ReconstructionConfig.model_validate_json(text).analysis
+    except (TypeError, ValueError):  # no config, or not one of ours (a test's result)
+        return AnalysisConfig()
+
+
+def analysis_region(
+    result: Any, max_side_A: float = AnalysisConfig().max_region_A
+) -> tuple[np.ndarray, np.ndarray]:
     """The box ``(lo, hi)`` Å analysed: the final positions' bounding box, its centre kept and
-    each side capped at `MAX_ANALYSIS_SIDE_A`."""
+    each side capped at ``max_side_A`` (``analysis.max_region_A``: the fit time grows with the
+    number of columns)."""
     scan = np.asarray(result.positions_final_A, dtype=np.float64)
     lo, hi = scan.min(axis=0), scan.max(axis=0)
     centre = (lo + hi) / 2
-    half = np.minimum((hi - lo) / 2, MAX_ANALYSIS_SIDE_A / 2)
+    half = np.minimum((hi - lo) / 2, max_side_A / 2)
     return centre - half, centre + half
 
 
-def analyse_precision(result: Any) -> PrecisionOutcome:
-    """The precision analysis of `result`'s phase, or why it does not apply (never raises for
-    the data: the analysis's own refusals become the reason)."""
-    from icgd_core.analysis import PrecisionOptions, precision_analysis, weak_phase_rad
+def analyse_precision(result: Any, config: AnalysisConfig | None = None) -> PrecisionOutcome:
+    """The precision analysis of `result`'s phase as ``config`` (default: the result's own
+    ``analysis`` section) says, or why it does not apply (never raises for the data: the
+    analysis's own refusals become the reason)."""
+    from icgd_core.analysis import (
+        ColumnFitOptions,
+        PrecisionOptions,
+        precision_analysis,
+        weak_phase_rad,
+    )
 
+    config = analysis_config(result) if config is None else config
+    if not config.enabled:
+        return _declined("analysis.enabled is false")
     if not result.completed:
         return _declined("the run stopped before its end (partial results are not analysed)")
     pixel = float(result.pixel_size_A)
@@ -137,7 +157,7 @@ def analyse_precision(result: Any) -> PrecisionOutcome:
                          f"{MAX_PIXEL_A} Å")
     if len(result.positions_final_A) < 2:
         return _declined("a single scan position: no region to analyse")
-    lo, hi = analysis_region(result)
+    lo, hi = analysis_region(result, config.max_region_A)
     region = {"region_lo_A": tuple(map(float, lo)), "region_hi_A": tuple(map(float, hi))}
     if np.any(hi - lo < MIN_ANALYSIS_SIDE_A):
         return _declined(f"the scanned region ({(hi - lo)[0]:.3g} × {(hi - lo)[1]:.3g} Å) is "
@@ -150,8 +170,14 @@ def analyse_precision(result: Any) -> PrecisionOutcome:
         return _declined("the scanned region lies outside the reconstructed object", **region)
     crop = obj[first[0]:end[0], first[1]:end[1]]
     try:
-        options = PrecisionOptions(region_lo_A=region["region_lo_A"],
-                                   region_hi_A=region["region_hi_A"])
+        options = PrecisionOptions(
+            fit=ColumnFitOptions(window_radius_A=config.fit_window_A),
+            min_separation_A=config.min_separation_A,
+            pair=tuple(config.species),
+            max_bond_A=config.max_bond_A,
+            region_lo_A=region["region_lo_A"],
+            region_hi_A=region["region_hi_A"],
+        )
         report = precision_analysis(weak_phase_rad(crop), pixel, origin + first * pixel,
                                     options=options)
     except (ValueError, ArithmeticError, RuntimeError) as exc:  # the analysis's refusals

@@ -13,12 +13,14 @@ import pytest
 import zarr
 from test_plots import make_result
 
+from icgd_core.config import AnalysisConfig, ReconstructionConfig
 from icgd_core.results import write_results
 from icgd_core.simulate.lattice import CrystalParams, phase_rad
 from worker.plots import write_plots
 from worker.report import (
     MAX_PIXEL_A,
     analyse_precision,
+    analysis_config,
     analysis_region,
     render_report,
     write_report,
@@ -114,6 +116,27 @@ def test_the_analysis_refusal_becomes_the_reason():
     small = mos2_result()
     small = dataclasses.replace(small, positions_final_A=small.positions_final_A[:3] * 0.1)
     assert "smaller than" in analyse_precision(small).reason
+
+
+def _with_analysis(result, **analysis):
+    config = ReconstructionConfig.model_validate_json(result.config_json)
+    config = config.model_copy(update={"analysis": AnalysisConfig(**analysis)})
+    return dataclasses.replace(result, config_json=config.model_dump_json())
+
+
+def test_the_analysis_follows_the_jobs_analysis_section():
+    off = analyse_precision(_with_analysis(mos2_result(), enabled=False))
+    assert (off.status, off.reason) == ("declined", "analysis.enabled is false")
+    named = analyse_precision(_with_analysis(mos2_result(), species=("W", "Se2")))
+    assert named.status == "measured", named.reason
+    assert named.report.pair == ("W", "Se2")
+    # a bond limit below the Mo–S2 distance (1.82 Å) leaves no bond to measure
+    short = analyse_precision(_with_analysis(mos2_result(), max_bond_A=1.0))
+    assert short.status == "declined"
+    assert "declined" in short.reason
+    small = _with_analysis(mos2_result(), max_region_A=8.0)
+    lo, hi = analysis_region(small, analysis_config(small).max_region_A)
+    assert np.allclose(hi - lo, 8.0)
 
 
 def test_a_defect_of_the_analysis_declines_instead_of_failing_the_job(monkeypatch, caplog):
