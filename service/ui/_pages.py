@@ -49,7 +49,7 @@ from service.deps import (
 from service.jobs import job_document, job_events, owned_job
 from service.layout import PREVIEW_NAMES
 from service.problems import Problem
-from service.results import results_preview, results_zip
+from service.results import results_preview, results_report, results_zip
 from service.sessions import COOKIE, COOKIE_PATH, same_origin
 from service.state import StateDep
 from worker.store import IllegalTransition, Job, JobStatus, TokenStatus
@@ -495,6 +495,12 @@ async def job_page_preview(
 ) -> FileResponse:
     """A preview image of the job (as ``GET /v1/jobs/{id}/previews/{name}.png``)."""
     return await results_preview(job_id, name, state, who.user)
+
+
+@router.get("/jobs/{job_id}/report", response_class=FileResponse)
+async def job_page_report(job_id: str, state: StateDep, who: PageUserDep) -> FileResponse:
+    """The job's report (as ``GET /v1/jobs/{id}/report``)."""
+    return await results_report(job_id, state, who.user)
 
 
 @router.get("/jobs/{job_id}/results.zip", response_class=StreamingResponse)

@@ -56,6 +56,12 @@ def test_the_report_is_served_to_its_owner_only_and_is_in_the_zip(tmp_path):
         assert "<section" not in other.text
         assert bob.get(f"/v1/jobs/{job['id']}/results.zip").status_code == 404
 
+        # the job page links it, and its /ui copy serves the same page to the page's user
+        page = alice.get(f"/ui/jobs/{job['id']}")
+        assert f'href="/ui/jobs/{job["id"]}/report"' in page.text
+        assert alice.get(f"/ui/jobs/{job['id']}/report").text == r.text
+        assert bob.get(f"/ui/jobs/{job['id']}/report").status_code == 404
+
         job = alice.get(job["links"]["self"]).json()
         manifest = alice.get(job["links"]["results"]).json()
         assert manifest["links"]["report"].endswith(f"/v1/jobs/{job['id']}/report")
