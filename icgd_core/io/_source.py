@@ -8,6 +8,7 @@ zarr array, a NumPy memmap) and reads a range of flat frame indices at a time.
 import math
 import os
 from collections.abc import Callable
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -53,13 +54,16 @@ class FrameSource:
     resolve_axis_order`); ``shape`` is the loader's view of it, frames (scan) first, with
     ``detector_transform`` applied to the detector axes; ``stored_shape`` is as stored.
     ``declared_scan_shape``: a scan shape the file's metadata declares for a frame stack
-    (a Merlin .hdr), used when ``data.scan_shape`` is not set.
+    (a Merlin .hdr), used when ``data.scan_shape`` is not set. ``array`` may be none when
+    ``read_frames``, ``shape`` and ``dtype`` are given. ``explain_read_error(exc)``: the
+    format's own :class:`DatasetError` for an exception raised while reading frames (a missing
+    HDF5 filter), or none.
     """
 
     def __init__(
         self,
         *,
-        format: DataFormat,
+        format: DataFormat | StrEnum,
         path: str,
         location: str,
         array: Any,
@@ -73,7 +77,9 @@ class FrameSource:
         axis_order: AxisOrder = AxisOrder.FRAMES_FIRST,
         detector_transform: DetectorTransform = DetectorTransform.IDENTITY,
         declared_scan_shape: tuple[int, int] | None = None,
+        declared_scan_source: str = "Merlin .hdr",
         describe: Callable[[], dict[str, Any]] | None = None,
+        explain_read_error: Callable[[Exception], DatasetError | None] | None = None,
     ):
         self.format = format
         self.path = path
@@ -91,7 +97,10 @@ class FrameSource:
         self.axis_order = AxisOrder(axis_order)
         self.detector_transform = DetectorTransform(detector_transform)
         self.declared_scan_shape = declared_scan_shape
+        self.declared_scan_source = declared_scan_source
+        """Where ``declared_scan_shape`` comes from, for messages (``Merlin .hdr``)."""
         self._describe = describe
+        self._explain_read_error = explain_read_error
         if len(self.stored_shape) in (3, 4):
             view = logical_shape(self.stored_shape, self.axis_order)
             det = transformed_frame_shape((view[-2], view[-1]), self.detector_transform)
@@ -166,6 +175,9 @@ class FrameSource:
         except DatasetError:
             raise
         except Exception as exc:  # readers raise many types (codecs, HDF5, OS); name them all
+            explained = None if self._explain_read_error is None else self._explain_read_error(exc)
+            if explained is not None:
+                raise explained from exc
             raise DatasetError(
                 f"{self.location}: cannot read frames {start}–{stop - 1}: "
                 f"{type(exc).__name__}: {exc}. {_read_fix(exc)}",
@@ -219,7 +231,10 @@ class FrameSource:
 def _read_fix(exc: Exception) -> str:
     text = str(exc).lower()
     if "filter" in text or "plugin" in text:
-        return "The data use a compression filter that is not installed: install icgd[formats]."
+        return (
+            "The data use a compression filter that is not installed: install hdf5plugin "
+            "(pip install hdf5plugin; part of icgd[core])."
+        )
     return "The file may be truncated or corrupt: re-copy or re-upload it."
 
 

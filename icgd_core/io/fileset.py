@@ -3,20 +3,25 @@ inside the dataset's own files.
 
 A dataset is a set of files in one folder, each with a role:
 
-- ``data``: the file the readers open (HDF5/EMD, .npy, zarr, Merlin .mib). Every format holds
-  its patterns in one file, so a dataset has exactly one.
+- ``data``: the file the readers open (HDF5/EMD, .npy, zarr, Merlin .mib, a DECTRIS
+  ``<series>_master.h5``, an EMPAD ``.xml``). A dataset has exactly one.
 - ``header``: a file the data file's reader finds beside it by name and reads too. Today: the
   Merlin acquisition header, ``<stem>.hdr`` (or ``.HDR``) beside ``<stem>.mib``, exactly the
   name :func:`icgd_core.io.mib.paired_files` looks for in the same folder.
-- ``companion``: a file kept with the dataset that no reader opens (a second acquisition, a
-  note, a reference image). Only the uploader gives this role; it is never inferred.
+- ``companion``: a file kept with the dataset. No reader opens one, except the data files of a
+  DECTRIS master (``<series>_data_00000N.h5`` beside ``<series>_master.h5``), which its reader
+  opens through the master's links (:mod:`icgd_core.io.dectris`), and the ``.raw`` an EMPAD
+  ``.xml`` names (:mod:`icgd_core.io.empad`): those are inferred as companions; any other
+  companion is given by the uploader only.
 
 :func:`assign_roles` gives every declared file its role from the uploader's roles and the
 names (before a byte is uploaded); a file that would play no role, two data files, a header
-that its data file's reader would not pair, or a companion the reader *would* read, is a
-:class:`FileSetError` naming the file. :func:`check_fileset` checks the bytes once they are
-there (the header is a Merlin header, the data file's reader pairs exactly the declared header
-and nothing else), so that nothing outside the dataset's declared files is ever read.
+that its data file's reader would not pair, or a companion the reader *would* read as a header,
+is a :class:`FileSetError` naming the file. :func:`check_fileset` checks the bytes once they
+are there (the header is a Merlin header, the data file's reader pairs exactly the declared
+header and nothing else, every data file a DECTRIS master links to and the .raw an EMPAD .xml
+names are declared companions), so that nothing outside the dataset's declared files is ever
+read.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from icgd_core.config import DataConfig, DataFormat
+from icgd_core.io.dectris import is_master_name, series_data_name
 from icgd_core.io.errors import DatasetError
 
 __all__ = [
@@ -52,11 +58,12 @@ DATA_SUFFIXES = {
 }
 """File name suffixes (lower-case) that name a data file, and the format they suggest."""
 _HEADER_SUFFIX = ".hdr"
+_EMPAD_XML, _EMPAD_RAW = ".xml", ".raw"
 # The suffixes `icgd_core.io.mib._beside` tries, in its order: the pairing is by exact name.
 _HEADER_SPELLINGS = (".hdr", ".HDR")
 _MIB_SPELLINGS = (".mib", ".MIB")
 _HDR_MAGIC = b"HDR"
-_MAX_DATA_FILES = 1  # every format holds its patterns in one file
+_MAX_DATA_FILES = 1  # every format is opened through one file (a DECTRIS series: its master)
 
 
 class FileRole(enum.StrEnum):
@@ -93,6 +100,19 @@ def _data_format_by_name(name: str) -> DataFormat | None:
     return DATA_SUFFIXES.get(_suffix(name).lower())
 
 
+def _is_data_name(name: str) -> bool:
+    """A data file by its name: a format's suffix, or an EMPAD ``.xml``."""
+    return _data_format_by_name(name) is not None or _suffix(name).lower() == _EMPAD_XML
+
+
+def _read_companion(data_name: str, name: str) -> bool:
+    """Whether the reader of ``data_name`` reads the companion ``name`` (by the names): a data
+    file of a DECTRIS master's series, or a ``.raw`` beside an EMPAD ``.xml``."""
+    if series_data_name(data_name, name):
+        return True
+    return _suffix(data_name).lower() == _EMPAD_XML and _suffix(name).lower() == _EMPAD_RAW
+
+
 def _may_be_mib(name: str, data_format: DataFormat) -> bool:
     """Whether the reader may open ``name`` as a Merlin .mib (and so pair a .hdr with it)."""
     if data_format is not DataFormat.AUTO:
@@ -126,10 +146,12 @@ def assign_roles(
     (``None`` where not given) and the names; ``data_format`` is ``metadata.data.format``.
 
     Inferred: an HDF5/EMD/npy/zarr/mib name is the data file (a lone file is, whatever its
-    name); the ``.hdr`` the data file's reader pairs with it (same stem, same folder) is its
-    header. Refused (:class:`FileSetError` naming the file): no data file, more than one, a
-    header no reader would read, a companion the reader would read as the header, a file with
-    no role, names that differ only in case (the pairing is by exact name)."""
+    name; of a DECTRIS series, the ``<series>_master.h5``); the ``.hdr`` the data file's
+    reader pairs with it (same stem, same folder) is its header; the ``<series>_data_00000N.h5``
+    beside a master are companions (its reader reads them). Refused (:class:`FileSetError`
+    naming the file): no data file, more than one, a header no reader would read, a companion
+    the reader would read as the header, a file with no role, names that differ only in case
+    (the pairing is by exact name)."""
     n = len(names)
     given = [None if r is None else FileRole(r) for r in (roles or [None] * n)]
     if len(given) != n:
@@ -171,6 +193,8 @@ def assign_roles(
             out.append(FileRole.HEADER)
         elif role is FileRole.COMPANION:
             out.append(FileRole.COMPANION)
+        elif role is None and _read_companion(data_name, name):
+            out.append(FileRole.COMPANION)  # a DECTRIS series' data file, an EMPAD .raw
         elif role is FileRole.HEADER:
             raise FileSetError(
                 f"{name!r} is declared the header, but no reader would read it: "
@@ -231,7 +255,10 @@ def _pick_data(names: Sequence[str], given: Sequence[FileRole | None]) -> int:
     open_ = [i for i, r in enumerate(given) if r is None]
     if len(names) == 1 and open_:
         return 0  # a lone file is the data file, whatever its name (data.format may say)
-    candidates = [i for i in open_ if _data_format_by_name(names[i]) is not None]
+    candidates = [i for i in open_ if _is_data_name(names[i])]
+    masters = [i for i in candidates if is_master_name(names[i])]
+    if len(candidates) > _MAX_DATA_FILES and len(masters) == 1:
+        return masters[0]  # a DECTRIS series: the master is opened, its data files are companions
     if len(candidates) > _MAX_DATA_FILES:
         first, second = (names[i] for i in candidates[:2])
         raise FileSetError(
@@ -275,11 +302,19 @@ def data_file(files: Sequence[Mapping[str, Any]]) -> Mapping[str, Any]:
 
 
 def read_files(files: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
-    """The entries the readers open: the data file and its header (not the companions)."""
+    """The entries the readers open: the data file, its header, and the companions that are
+    the data files of a DECTRIS master's series or the .raw beside an EMPAD .xml (by name); not
+    the other companions."""
     roles = [entry.get("role") for entry in files]
     if not any(roles):
         return [data_file(files)]
-    return [e for e in files if e.get("role") in (FileRole.DATA, FileRole.HEADER)]
+    data_name = str(data_file(files)["name"])
+    return [
+        e
+        for e in files
+        if e.get("role") in (FileRole.DATA, FileRole.HEADER)
+        or (e.get("role") == FileRole.COMPANION and _read_companion(data_name, str(e["name"])))
+    ]
 
 
 def _same(a: str | Path, b: str | Path) -> bool:
@@ -288,9 +323,10 @@ def _same(a: str | Path, b: str | Path) -> bool:
 
 def check_fileset(files: Sequence[Mapping[str, Any]], data: DataConfig) -> None:
     """Check the files of a dataset (record entries ``{name, path, role}``) before a reader
-    opens them: each header holds a Merlin acquisition header, and the data file's reader
-    pairs exactly its declared header (none when none is declared) and no other file, so that
-    nothing outside the dataset's files is read. A record without roles (written before
+    opens them: each header holds a Merlin acquisition header, the data file's reader
+    pairs exactly its declared header (none when none is declared) and no other file, and every
+    data file a DECTRIS master links to is one of the dataset's companions, so that nothing
+    outside the dataset's files is read. A record without roles (written before
     roles existed) is left as it is. Messages name the files as the uploader does; raises
     :class:`DatasetError`."""
     if not any(entry.get("role") for entry in files):
@@ -326,6 +362,10 @@ def check_fileset(files: Sequence[Mapping[str, Any]], data: DataConfig) -> None:
     paired = None
     if fmt is DataFormat.MIB:
         _, paired = paired_files(path)
+    if fmt is DataFormat.HDF5:
+        _check_master_links(files, entry, data)
+    if fmt == "empad":
+        _check_empad_raw(files, entry)
     if paired is not None and not any(_same(paired, e["path"]) for e in headers):
         raise DatasetError(
             f"{name!r}: the Merlin reader would read {paired.name!r} beside it as its header, "
@@ -340,4 +380,54 @@ def check_fileset(files: Sequence[Mapping[str, Any]], data: DataConfig) -> None:
                 f"(format {fmt.value} by its content), so the header would never be read; "
                 "remove it, or declare it with role 'companion'",
                 path=header["name"],
+            )
+
+
+def _declared_companion(
+    files: Sequence[Mapping[str, Any]], entry: Mapping[str, Any], target: Path, what: str
+) -> None:
+    name = str(entry["name"])
+    declared = [e for e in files if _same(target, e["path"])]
+    if not declared or declared[0] is entry:
+        raise DatasetError(
+            f"{name!r}: {what} {target.name!r}, which is not one of this dataset's files; "
+            "upload it in the same dataset (it is a companion that the reader reads)",
+            path=name,
+        )
+    if declared[0].get("role") != FileRole.COMPANION:
+        raise DatasetError(
+            f"{declared[0]['name']!r} is read by the reader of {name!r} ({what} it); declare "
+            "it with role 'companion'",
+            path=str(declared[0]["name"]),
+        )
+
+
+def _check_empad_raw(files: Sequence[Mapping[str, Any]], entry: Mapping[str, Any]) -> None:
+    """The ``.raw`` the EMPAD ``.xml`` ``entry`` names is a declared companion beside it."""
+    from icgd_core.io.empad import read_empad_xml
+
+    parsed = read_empad_xml(str(entry["path"]))
+    target = Path(str(entry["path"])).parent / parsed.raw_filename
+    _declared_companion(files, entry, target, "the EMPAD .xml names the frames file")
+
+
+def _check_master_links(
+    files: Sequence[Mapping[str, Any]], entry: Mapping[str, Any], data: DataConfig
+) -> None:
+    """Every data file the DECTRIS master ``entry`` links to (when the reader reads it as a
+    master) is a declared companion in the master's folder."""
+    from icgd_core.io.dectris import reader_links
+
+    path = str(entry["path"])
+    try:
+        links = reader_links(path, data)
+    except DatasetError:
+        raise
+    except OSError:
+        return  # not readable as HDF5: the probe names what is wrong with the data file itself
+    for link in links or ():
+        if link.file_name is not None:
+            target = Path(path).parent / link.file_name
+            _declared_companion(
+                files, entry, target, f"the DECTRIS master links '{link.name}' to the data file"
             )

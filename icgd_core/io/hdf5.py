@@ -36,7 +36,7 @@ from icgd_core.physics import wavelength_A
 if TYPE_CHECKING:
     from icgd_core.simulate import Simulation
 
-__all__ = ["HDF5_SIGNATURE", "open_hdf5", "write_simulation_h5"]
+__all__ = ["HDF5_SIGNATURE", "filter_error", "missing_filters", "open_hdf5", "write_simulation_h5"]
 
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 _MAX_LISTED = 20
@@ -46,7 +46,8 @@ _MAX_SOFT_LINKS = 16  # HDF5's own default limit on link traversals (H5L_NUM_LIN
 def _h5py():
     import h5py
 
-    # compression filters (bitshuffle, LZ4, ...) when the ``formats`` extra is installed
+    # compression filters (bitshuffle, LZ4, Blosc, ...): hdf5plugin is a core dependency, but a
+    # missing one is named by the filter checks rather than failing here
     with contextlib.suppress(ImportError):
         import hdf5plugin  # noqa: F401
     return h5py
@@ -202,6 +203,61 @@ def _vetted_object(f, name: str, path: str, *, check_storage: bool = True):
     return obj
 
 
+# Registered HDF5 filters (https://github.com/HDFGroup/hdf5_plugins/blob/master/docs/
+# RegisteredFilterPlugins.md) that detector data use; a file's own name for a filter is shown too.
+_FILTER_NAMES = {
+    1: "deflate (gzip)", 2: "shuffle", 3: "fletcher32", 4: "szip", 5: "nbit",
+    6: "scaleoffset", 307: "bzip2", 32000: "LZF", 32001: "Blosc", 32004: "LZ4",
+    32008: "bitshuffle", 32013: "zfp", 32015: "Zstandard", 32017: "SZ", 32026: "Blosc2",
+}  # fmt: skip
+
+
+def missing_filters(dset) -> list[tuple[int, str]]:
+    """``(id, name)`` of each filter in ``dset``'s pipeline that this HDF5 cannot apply."""
+    h5py = _h5py()
+    plist = dset.id.get_create_plist()
+    missing = []
+    for i in range(plist.get_nfilters()):
+        code, _, _, raw_name = plist.get_filter(i)
+        if h5py.h5z.filter_avail(code):
+            continue
+        known = _FILTER_NAMES.get(int(code))
+        own = raw_name.decode("utf-8", "replace").split(";")[0].strip() if raw_name else ""
+        name = known or own or "unregistered filter"
+        if own and known and own.lower() not in known.lower():
+            name = f"{known}, '{own}' in the file"
+        missing.append((int(code), name))
+    return missing
+
+
+def _filter_message(path: str, name: str, missing: list[tuple[int, str]]) -> str:
+    which = ", ".join(f"'{n}' (HDF5 filter id {code})" for code, n in missing)
+    return (
+        f"'{path}': dataset '{name}' is compressed with {which}, which this installation "
+        "cannot decompress: install hdf5plugin (pip install hdf5plugin; part of icgd[core]) "
+        "on the server and worker, or store the frames with gzip or no compression"
+    )
+
+
+def filter_error(dset, name: str, path: str) -> DatasetError | None:
+    """The :class:`DatasetError` naming the filters of ``dset`` that are not installed, or none
+    when every filter is (the error was something else)."""
+    try:
+        missing = missing_filters(dset)
+    except Exception:  # the property list cannot be read: nothing to say
+        return None
+    if not missing:
+        return None
+    return DatasetError(_filter_message(path, name, missing), path=path, dataset=name)
+
+
+def _check_filters(dset, name: str, path: str) -> None:
+    """Refuse, before reading a frame, a dataset compressed with a filter not installed here."""
+    error = filter_error(dset, name, path)
+    if error is not None:
+        raise error
+
+
 def _open_error(path: str, exc: OSError) -> DatasetError:
     text = str(exc)
     size = os.path.getsize(path)
@@ -250,8 +306,25 @@ def _open_file(path: str):
         raise
 
 
+_DEFAULT_DATASET_PATH = DataConfig.model_fields["dataset_path"].default
+_MASTER_PATHS = ("/entry/data", "entry/data", "/entry/data/")
+
+
+def _reads_dectris_master(f, data: DataConfig) -> bool:
+    """Whether ``f`` is read as a DECTRIS master: it is one, and ``data.dataset_path`` names
+    its ``/entry/data`` or is the default while the file has no such dataset."""
+    from icgd_core.io.dectris import is_master
+
+    if data.dataset_path in _MASTER_PATHS:
+        return is_master(f)
+    if data.dataset_path != _DEFAULT_DATASET_PATH:
+        return False
+    return f.get(_DEFAULT_DATASET_PATH, getlink=True) is None and is_master(f)
+
+
 def open_hdf5(path: str, data: DataConfig) -> FrameSource:
-    """The frames at ``data.dataset_path`` of an HDF5/EMD file."""
+    """The frames at ``data.dataset_path`` of an HDF5/EMD file, or those of a DECTRIS master's
+    series (:mod:`icgd_core.io.dectris`)."""
     h5py = _h5py()
     path = str(path)
     with open(path, "rb") as fh:
@@ -269,6 +342,10 @@ def open_hdf5(path: str, data: DataConfig) -> FrameSource:
         fh.close()
 
     try:
+        if _reads_dectris_master(f, data):
+            from icgd_core.io.dectris import open_dectris
+
+            return open_dectris(path, data, f, close)
         name = data.dataset_path
         obj = _vetted_object(f, name, path, check_storage=False)
         if obj is None or not isinstance(obj, h5py.Dataset):
@@ -298,8 +375,10 @@ def open_hdf5(path: str, data: DataConfig) -> FrameSource:
             axis_order=order,
             detector_transform=data.detector_transform,
             describe=lambda: _describe(f, obj, path, hint),
+            explain_read_error=lambda exc: filter_error(obj, obj.name, path),
         )
         _check_storage(obj, name, path)
+        _check_filters(obj, obj.name, path)
         return source
     except BaseException:
         close()

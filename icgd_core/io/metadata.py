@@ -32,7 +32,7 @@ def _scan_source(src, data: DataConfig) -> str | None:
     if src.scan_shape_in_file is not None and data.frame_offset == 0:
         return "the array's shape"
     if src.declared_scan_shape is not None:
-        return "Merlin .hdr"
+        return src.declared_scan_source
     return None
 
 
@@ -83,7 +83,9 @@ def read_metadata(path: str | Path, data: DataConfig | None = None) -> dict[str,
             order_source = "the format: Merlin frames follow one another"
         else:
             order_source = "default: no metadata names the axes, the shape is unambiguous"
-        suggested_data: dict[str, Any] = {"format": src.format.value}
+        # EMPAD has no data.format of its own: ``auto`` reads it
+        fmt = src.format.value if isinstance(src.format, DataFormat) else DataFormat.AUTO.value
+        suggested_data: dict[str, Any] = {"format": fmt}
         if src.dataset_path is not None:
             suggested_data["dataset_path"] = src.dataset_path
         if scan_shape is not None and len(src.shape) == 3:

@@ -9,6 +9,7 @@ import numpy as np
 from icgd_core.config import DataConfig, DataFormat
 from icgd_core.conventions import REAL
 from icgd_core.io._source import FrameSource, check_positions, scan_shape_suggestions
+from icgd_core.io.empad import ReaderFormat, looks_like_empad_xml, open_empad
 from icgd_core.io.errors import DatasetError
 from icgd_core.io.hdf5 import HDF5_SIGNATURE, open_hdf5
 from icgd_core.io.mib import HDR_MAGIC, MIB_MAGIC, open_mib
@@ -57,8 +58,9 @@ def _missing(path: Path) -> DatasetError:
     )
 
 
-def detect_format(path: str | Path) -> DataFormat:
-    """The format of ``path`` from its signature (HDF5, .npy, Merlin) or zarr metadata."""
+def detect_format(path: str | Path) -> DataFormat | ReaderFormat:
+    """The format of ``path`` from its signature (HDF5, .npy, Merlin, an EMPAD ``.xml``) or
+    zarr metadata. EMPAD has no ``data.format`` of its own: it is read with ``auto`` only."""
     p = Path(path)
     if not p.exists():
         raise _missing(p)
@@ -83,6 +85,16 @@ def detect_format(path: str | Path) -> DataFormat:
             return DataFormat.MIB
         if head.startswith(HDR_MAGIC) and p.suffix.lower() == ".hdr":
             return DataFormat.MIB  # a Merlin acquisition header: its .mib is beside it
+        if p.suffix.lower() == ".xml":
+            fh.seek(0)
+            if looks_like_empad_xml(fh.read(4096)):
+                return ReaderFormat.EMPAD
+        if p.suffix.lower() == ".raw":
+            raise DatasetError(
+                f"'{p}': an EMPAD .raw holds only the frames; open the acquisition .xml that "
+                "names it (upload both in one dataset: the .xml is the data file)",
+                path=str(p),
+            )
         offset = 512  # HDF5 allows a user block of 512 · 2^n bytes before the superblock
         while offset + 8 <= size:
             fh.seek(offset)
@@ -93,7 +105,7 @@ def detect_format(path: str | Path) -> DataFormat:
     hint = (
         f"its name says {claimed.value} but the signature is missing (corrupt or wrong name)"
         if claimed is not None
-        else "it is not HDF5/EMD, .npy, zarr or Merlin .mib"
+        else "it is not HDF5/EMD, .npy, zarr, Merlin .mib or an EMPAD .xml"
     )
     raise DatasetError(
         f"'{p}': cannot tell the format from its first bytes {head!r}: {hint}; set data.format "
@@ -123,6 +135,8 @@ def open_source(path: str | Path, data: DataConfig) -> FrameSource:
             return open_zarr(str(p), data)
         elif fmt is DataFormat.MIB:
             return open_mib(str(p), data)
+        elif fmt is ReaderFormat.EMPAD:
+            return open_empad(str(p), data)
         else:
             raise DatasetError(f"data.format '{fmt}' has no reader", path=str(p))
     except OSError as exc:  # permissions, I/O errors: the readers name their own format errors
@@ -305,7 +319,7 @@ class DatasetInfo:
     """What a cheap look at a dataset file tells."""
 
     format: str
-    """``hdf5``, ``npy``, ``zarr`` or ``mib``."""
+    """``hdf5``, ``npy``, ``zarr``, ``mib`` or ``empad``."""
     path: str
     dataset_path: str | None
     """The dataset inside an HDF5 file or zarr group (none for .npy, .mib, a zarr array)."""
