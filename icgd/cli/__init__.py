@@ -34,6 +34,7 @@ _COMMAND_MODULES = (
     "watch",
     "cancel",
     "download",
+    "analyze",
     "demo",
     "inspect",
 )

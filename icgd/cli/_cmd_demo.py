@@ -5,7 +5,9 @@ simulates a MoS2-like 4D-STEM dataset with a mixture of scan errors (affine, fla
 a smooth distortion, jitter), uploads it over HTTP, runs an iCGD job and a conventional-GD job
 with the same schedule, follows them stage by stage, downloads the results and prints the RMS
 position error (mean translation removed) before correction, after conventional GD and after
-iCGD. Images of the phase and of the position corrections go to ``--out``.
+iCGD. Each job's report (``<mode>-report.html``: config, calibration, timings, the worker's
+plots and the precision analysis), the worker's preview plots (``<mode>-<plot>.png``) and the
+results archive (``<mode>-results.zip``) go to ``--out``.
 
 This command imports the numerical core (to simulate and to score); the client commands do not.
 """
@@ -77,7 +79,8 @@ def register(subparsers) -> None:
     )
     parser.add_argument("--quick", action="store_true", help="a small dataset (< 1 min)")
     parser.add_argument(
-        "--out", type=Path, default=Path("icgd-demo"), help="folder for images and results"
+        "--out", type=Path, default=Path("icgd-demo"),
+        help="folder for the reports (<mode>-report.html), plots and results",
     )
     parser.add_argument(
         "--serve", action="store_true",
@@ -176,51 +179,6 @@ def _config(sim, plan: DemoPlan, mode: str) -> dict[str, Any]:
     return config
 
 
-def _phase_png(obj: Any, path: Path) -> None:
-    import numpy as np
-    from PIL import Image
-
-    phase = np.angle(np.asarray(obj))
-    lo, hi = np.percentile(phase, [0.5, 99.5])
-    scaled = np.clip((phase - lo) / max(hi - lo, 1e-12), 0, 1)
-    image = Image.fromarray((255 * scaled).astype(np.uint8))
-    scale = max(1, 512 // max(image.size))
-    image.resize((image.width * scale, image.height * scale), Image.NEAREST).save(path)
-
-
-def _corrections_png(nominal: Any, final: Any, truth: Any, path: Path) -> None:
-    """Arrows from each nominal position: the true error (grey) and the correction (red),
-    both with the mean translation removed and magnified so that they are visible."""
-    import numpy as np
-    from PIL import Image, ImageDraw
-
-    nominal = np.asarray(nominal, dtype=np.float64)
-    found = np.asarray(final, dtype=np.float64) - nominal
-    found -= found.mean(axis=0)
-    true = np.asarray(truth, dtype=np.float64) - nominal
-    true -= true.mean(axis=0)
-    size, margin = 640, 40
-    lo, hi = nominal.min(axis=0), nominal.max(axis=0)
-    span = float(max(hi - lo)) or 1.0
-    to_px = (size - 2 * margin) / span
-    step = span / max(1.0, np.sqrt(len(nominal)) - 1)
-    longest = float(max(np.abs(true).max(), np.abs(found).max(), 1e-9))
-    gain = 0.9 * step / longest
-    image = Image.new("RGB", (size, size), "white")
-    draw = ImageDraw.Draw(image)
-    for arrows, colour, width in ((true, (170, 170, 170), 4), (found, (200, 30, 30), 1)):
-        for r, d in zip(nominal, arrows, strict=True):
-            y0, x0 = margin + (r - lo) * to_px
-            y1, x1 = margin + (r + gain * d - lo) * to_px
-            draw.line([(x0, y0), (x1, y1)], fill=colour, width=width)
-            draw.ellipse([(x0 - 1, y0 - 1), (x0 + 1, y0 + 1)], fill=(0, 0, 0))
-    draw.text(
-        (8, 8), f"from each nominal position: grey = true error, red = correction (x{gain:.2g})",
-        fill=(0, 0, 0),
-    )
-    image.save(path)
-
-
 def _say(message: str) -> None:
     print(message, flush=True)
 
@@ -264,22 +222,18 @@ def _demo(args: argparse.Namespace) -> int:
                     mode: client.submit(dataset, _config(sim, plan, mode), labels={"demo": mode})
                     for mode in ("icgd", "gd")
                 }
-                finals = {}
+                finals, reports = {}, {}
                 for mode, job in jobs.items():
                     _say(f"{_TITLES[mode]}: job {job.id}")
                     job.wait(progress=progress)
-                    finals[mode] = _collect(job, mode, out)
+                    finals[mode], reports[mode] = _collect(job, mode, out)
             except IcgdError as exc:
                 raise _DemoError(f"the demo failed: {exc}", log_path) from exc
             rms = {
                 "nominal": rms_error_A(sim.positions_nominal_A, sim.positions_true_A),
                 **{mode: rms_error_A(finals[mode], sim.positions_true_A) for mode in finals},
             }
-            _corrections_png(sim.positions_nominal_A, finals["icgd"], sim.positions_true_A,
-                             out / "icgd-corrections.png")
-            _corrections_png(sim.positions_nominal_A, finals["gd"], sim.positions_true_A,
-                             out / "gd-corrections.png")
-            _report(rms, out, time.monotonic() - started)
+            _summary(rms, reports, out, time.monotonic() - started)
             if args.serve:
                 _say(f"serving at {url}/ui/jobs — press Ctrl-C to stop")
                 with contextlib.suppress(KeyboardInterrupt):
@@ -297,25 +251,38 @@ def _client_options(tmp_path: Path):
     return ClientOptions(resume_file=tmp_path / "uploads.json")
 
 
-def _collect(job, mode: str, out: Path):
-    """Download the results and the previews; return the final positions (read over HTTP)."""
+_PLOTS = ("phase", "amplitude", "probe", "positions", "error")
+
+
+def _collect(job, mode: str, out: Path) -> tuple[Any, Path | None]:
+    """Download the results, the worker's plots and the report; return the final positions
+    (read over HTTP) and the report's path (none when the worker wrote no report)."""
     import numpy as np
 
+    from icgd.client import NotFound
+
     job.download(out / f"{mode}-results.zip")
-    results = job.results()
-    final = np.asarray(results["positions/final"][:])
-    _phase_png(results["object"][:], out / f"{mode}-phase.png")
-    for name in ("phase", "positions", "error"):
-        with contextlib.suppress(Exception):
-            (out / f"{mode}-preview-{name}.png").write_bytes(job.preview(name))
-    return final
+    final = np.asarray(job.results()["positions/final"][:])
+    for name in _PLOTS:
+        with contextlib.suppress(NotFound):
+            (out / f"{mode}-{name}.png").write_bytes(job.preview(name))
+    try:
+        report = job.save_report(out / f"{mode}-report.html")
+    except NotFound:
+        _say(f"  (job {job.id} has no report: see the server log)")
+        report = None
+    return final, report
 
 
-def _report(rms: dict[str, float], out: Path, elapsed_s: float) -> None:
+def _summary(rms: dict[str, float], reports: dict[str, Path | None], out: Path,
+             elapsed_s: float) -> None:
     _say("")
     _say("RMS position error, mean translation removed:")
     _say(f"  before correction (nominal)  {rms['nominal']:.4f} Å")
     _say(f"  after conventional GD        {rms['gd']:.4f} Å")
     _say(f"  after iCGD                   {rms['icgd']:.4f} Å")
     _say(f"residual_rms_A nominal={rms['nominal']:.6f} gd={rms['gd']:.6f} icgd={rms['icgd']:.6f}")
-    _say(f"images and results in {out} ({elapsed_s:.0f} s in all)")
+    _say(f"plots and results in {out} ({elapsed_s:.0f} s in all)")
+    for mode, path in reports.items():
+        if path is not None:
+            _say(f"report ({_TITLES[mode]}): {path}")

@@ -358,12 +358,40 @@ class Job:
         stem = name.removesuffix(".png")
         return self._transport.request("GET", f"/v1/jobs/{self.id}/previews/{stem}.png").content
 
+    def report(self) -> str:
+        """The job's report (``GET /v1/jobs/{id}/report``): one self-contained HTML page with
+        the config, the calibration record, the timings, the plots and the precision analysis.
+
+        Written by the worker with the results (also ``report.html`` in ``results.zip``); a
+        job without results yet raises :class:`NotFound`.
+        """
+        return self._transport.request("GET", f"/v1/jobs/{self.id}/report").text
+
+    def save_report(self, dest: str | os.PathLike) -> Path:
+        """Write :meth:`report` to ``dest`` (a file, or a folder for ``<job id>.report.html``),
+        atomically; the path written."""
+        target = Path(dest).expanduser()
+        if target.is_dir():
+            target = target / f"{self.id}.report.html"
+        text = self.report()
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.parent / f".{target.name}.{uuid.uuid4().hex}.part"
+        try:
+            tmp.write_text(text, encoding="utf-8")
+            os.replace(tmp, target)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+        return target
+
     def download(self, dest: str | os.PathLike) -> Path:
         """Download ``results.zip`` to ``dest`` (a file, or a folder for ``<job id>.zip``).
 
-        The archive holds the zarr store under ``results.zarr/`` and the preview images under
-        ``previews/``: ``zarr.open_group(zarr.storage.ZipStore(path, mode="r"),
-        path="results.zarr", mode="r")``.
+        The archive holds the zarr store under ``results.zarr/``, the preview images under
+        ``previews/`` and the report as ``report.html`` (:meth:`save_report` fetches only that):
+        ``zarr.open_group(zarr.storage.ZipStore(path, mode="r"), path="results.zarr",
+        mode="r")``.
 
         The archive is streamed to a temporary file beside the target and renamed into place
         only when complete, so ``dest`` never holds half an archive.

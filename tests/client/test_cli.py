@@ -127,3 +127,53 @@ def test_cancel_of_a_queued_job_and_watch_exits_1(server, small_dataset, tmp_pat
     code, _, err = _run(capsys, "watch", job_id, "-q", "--timeout", "60", "--url", server.url)
     assert code == EXIT_FAILED
     assert f"job {job_id} cancelled" in err
+
+
+def test_download_report_and_analyze_a_jobs_results(server, small_dataset, config_file, tmp_path,
+                                                    capsys):
+    url = ("--url", server.url)
+    code, out, _ = _run(capsys, "submit", str(small_dataset[0]), "--config", str(config_file),
+                        "--wait", "-q", "--json", *url)
+    assert code == EXIT_OK
+    job_id = json.loads(out)["id"]
+    on_server = server.storage / "jobs" / job_id
+
+    folder = tmp_path / "reports"
+    folder.mkdir()
+    code, out, _ = _run(capsys, "download", job_id, str(folder), "--report", *url)
+    assert code == EXIT_OK
+    assert out.strip() == str(folder / f"{job_id}.report.html")
+    assert [p.name for p in folder.iterdir()] == [f"{job_id}.report.html"]  # no zip
+    page = (folder / f"{job_id}.report.html").read_text(encoding="utf-8")
+    assert page == (on_server / "report.html").read_text(encoding="utf-8")
+    code, out, _ = _run(capsys, "download", job_id, str(tmp_path / "r.html"), "--report",
+                        "--json", *url)
+    assert code == EXIT_OK
+    assert json.loads(out)["kind"] == "report"
+    assert (tmp_path / "r.html").read_text(encoding="utf-8") == page
+
+    zip_path = tmp_path / "results.zip"
+    assert _run(capsys, "download", job_id, str(zip_path), *url)[0] == EXIT_OK
+    assert zipfile.ZipFile(zip_path).read("report.html").decode("utf-8") == page
+
+    # the 10 × 10 scan of 0.4 Å steps is too small to analyse: the worker declined, with why
+    documents = []
+    for source in (f"{server.url}/v1/jobs/{job_id}/results/zarr", str(zip_path),
+                   str(on_server / "results.zarr")):
+        code, out, err = _run(capsys, "analyze", source, "--json")
+        assert code == EXIT_OK, err
+        documents.append(json.loads(out))
+    for document in documents:
+        assert document["status"] == "declined"
+        assert "smaller than" in document["reason"]
+        assert {k: v for k, v in document.items() if k != "source"} == {
+            k: v for k, v in documents[0].items() if k != "source"
+        }
+    code, out, _ = _run(capsys, "analyze", f"{server.url}/v1/jobs/{job_id}/results/zarr")
+    assert code == EXIT_OK
+    assert ": declined" in out.splitlines()[0]
+    assert "smaller than" in out
+
+    code, _, err = _run(capsys, "analyze", f"{server.url}/v1/jobs/nope/results/zarr")
+    assert code == EXIT_SERVER
+    assert "404" in err

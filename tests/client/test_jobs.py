@@ -185,3 +185,20 @@ def test_wait_falls_back_to_polling_when_the_event_stream_fails(
     assert [s["status"] for s in final["stages"]] == ["done"] * len(final["stages"])
     observed = [STAGE_ORDER.index(d["stage"]) for d in seen if d.get("stage")]
     assert observed == sorted(observed)
+
+
+def test_report_is_the_workers_html_page_and_saves_atomically(server, client, finished, tmp_path):
+    job_id, _ = finished
+    job = client.job(job_id)
+    page = job.report()
+    assert page.startswith("<!DOCTYPE html>")
+    assert f"job {job_id}" in page
+    assert page == (server.storage / "jobs" / job_id / "report.html").read_text(encoding="utf-8")
+    path = job.save_report(tmp_path)
+    assert path == tmp_path / f"{job_id}.report.html"
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary left behind
+    assert path.read_text(encoding="utf-8") == page
+    assert job.save_report(tmp_path / "sub" / "r.html").read_text(encoding="utf-8") == page
+    with pytest.raises(NotFound) as caught:
+        client.job("no-such-job").report()
+    assert "no-such-job" in caught.value.detail

@@ -47,16 +47,23 @@ def test_demo_prints_residuals_with_icgd_below_nominal_and_conventional_gd(demo)
     assert "after conventional GD" in stdout
 
 
-def test_demo_writes_images_and_results(demo):
+def test_demo_writes_the_workers_plots_reports_and_results(demo):
     import zipfile
 
     from PIL import Image
 
-    out, _ = demo
+    out, stdout = demo
     for mode in ("icgd", "gd"):
-        for name in ("phase", "corrections"):
-            with Image.open(out / f"{mode}-{name}.png") as image:
+        for name in ("phase", "positions", "error"):
+            with Image.open(out / f"{mode}-{name}.png") as image:  # the worker's previews
                 image.load()
                 assert min(image.size) >= 32
                 assert image.convert("L").getextrema()[0] != image.convert("L").getextrema()[1]
+        report = out / f"{mode}-report.html"
+        text = report.read_text(encoding="utf-8")
+        assert text.startswith("<!DOCTYPE html>")
+        assert 'id="precision"' in text
+        assert "data:image/png;base64," in text  # the plots, embedded
+        assert str(report.resolve()) in stdout  # the demo ends by naming the report
         assert zipfile.is_zipfile(out / f"{mode}-results.zip")
+    assert not list(out.glob("*-corrections.png"))  # the demo draws nothing of its own
