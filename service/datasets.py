@@ -27,7 +27,7 @@ from icgd_core.config import DataConfig, DataFormat
 from icgd_core.io.fileset import FileRole, FileSetError, assign_roles, header_name_for
 from service.deps import CurrentUser, off_loop
 from service.layout import check_file_name
-from service.limits import MAX_METADATA_BYTES, MAX_PAGE_LIMIT, MAX_PAGE_OFFSET, json_size
+from service.limits import MAX_METADATA_BYTES, MAX_PAGE_LIMIT, MAX_PAGE_OFFSET, bounded_json
 from service.problems import PROBLEM_RESPONSES, FieldError, Problem, validation_problem
 from service.state import ServiceState, StateDep
 from service.uploads import create_file_upload, upload_url
@@ -108,12 +108,7 @@ class DatasetCreate(BaseModel):
     @field_validator("metadata")
     @classmethod
     def _bounded_metadata(cls, metadata: dict[str, Any]) -> dict[str, Any]:
-        size = json_size(metadata)
-        if size > MAX_METADATA_BYTES:
-            raise ValueError(
-                f"metadata takes {size} bytes as JSON; at most {MAX_METADATA_BYTES} are "
-                "accepted: keep large data in the files"
-            )
+        bounded_json(metadata, MAX_METADATA_BYTES, "metadata", "keep large data in the files")
         return metadata
 
     @model_validator(mode="after")

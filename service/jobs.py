@@ -20,7 +20,7 @@ from icgd_core.io.fileset import data_file
 from icgd_core.memory import check_job_memory, default_memory_limit_bytes
 from service.deps import CurrentUser, off_loop
 from service.ingest import data_config_of
-from service.limits import MAX_LABELS_BYTES, MAX_PAGE_LIMIT, MAX_PAGE_OFFSET, json_size
+from service.limits import MAX_LABELS_BYTES, MAX_PAGE_LIMIT, MAX_PAGE_OFFSET, bounded_json
 from service.probe_runner import probe_limits, run_probe
 from service.problems import PROBLEM_RESPONSES, FieldError, Problem, validation_problem
 from service.settings import Settings
@@ -60,12 +60,12 @@ class JobCreate(BaseModel):
     @field_validator("labels")
     @classmethod
     def _bounded_labels(cls, labels: dict[str, _Label]) -> dict[str, _Label]:
-        size = json_size(labels)
-        if size > MAX_LABELS_BYTES:
-            raise ValueError(
-                f"labels take {size} bytes as JSON; at most {MAX_LABELS_BYTES} are accepted: "
-                "keep labels short (large data belongs in the dataset's files)"
-            )
+        bounded_json(
+            labels,
+            MAX_LABELS_BYTES,
+            "labels",
+            "keep labels short (large data belongs in the dataset's files)",
+        )
         return labels
 
 

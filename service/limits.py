@@ -16,6 +16,7 @@ __all__ = [
     "MAX_METADATA_BYTES",
     "MAX_PAGE_LIMIT",
     "MAX_PAGE_OFFSET",
+    "bounded_json",
     "json_size",
 ]
 
@@ -38,3 +39,14 @@ MAX_HEADER_INT = 2**63 - 1
 def json_size(value: object) -> int:
     """Bytes of ``value`` as compact UTF-8 JSON (what the job store keeps)."""
     return len(json.dumps(value, separators=(",", ":"), ensure_ascii=False).encode("utf-8"))
+
+
+def bounded_json(value: object, limit: int, what: str, advice: str) -> object:
+    """``value`` unchanged when its JSON takes at most ``limit`` bytes, else a ``ValueError``
+    (a pydantic validator's 422) naming ``what`` and the ``advice``."""
+    size = json_size(value)
+    if size > limit:
+        raise ValueError(
+            f"{what} takes {size} bytes as JSON; at most {limit} are accepted: {advice}"
+        )
+    return value

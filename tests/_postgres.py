@@ -22,6 +22,7 @@ import subprocess
 import tempfile
 import time
 import urllib.parse
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,6 +33,7 @@ __all__ = [
     "PostgresServer",
     "PostgresUnavailable",
     "find_binaries",
+    "server_for_tests",
     "start_server",
 ]
 
@@ -216,3 +218,21 @@ def start_server() -> PostgresServer:
         last_error = (log.read_text() if log.exists() else done.stderr)[-2000:] or last_error
     shutil.rmtree(base, ignore_errors=True)
     raise PostgresUnavailable(f"the PostgreSQL server did not start: {last_error}")
+
+
+@contextlib.contextmanager
+def server_for_tests() -> Iterator[PostgresServer]:
+    """A started server for a fixture, stopped afterwards: the test is skipped where none can
+    be started, and fails instead under CI (``CI=true``), which must test PostgreSQL."""
+    import pytest
+
+    try:
+        server = start_server()
+    except PostgresUnavailable as exc:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"PostgreSQL is required in CI: {exc}")
+        pytest.skip(f"PostgreSQL not available: {exc}")
+    try:
+        yield server
+    finally:
+        server.stop()

@@ -11,6 +11,7 @@ from icgd_core.conventions import REAL
 from icgd_core.io._source import FrameSource, check_positions, scan_shape_suggestions
 from icgd_core.io.empad import ReaderFormat, looks_like_empad_xml, open_empad
 from icgd_core.io.errors import DatasetError
+from icgd_core.io.fileset import DATA_SUFFIXES
 from icgd_core.io.hdf5 import HDF5_SIGNATURE, open_hdf5
 from icgd_core.io.mib import HDR_MAGIC, MIB_MAGIC, open_mib
 from icgd_core.io.npy import NPY_MAGIC, open_npy
@@ -30,17 +31,7 @@ __all__ = [
     "sibling_path",
 ]
 
-_SUFFIXES = {
-    ".h5": DataFormat.HDF5,
-    ".hdf5": DataFormat.HDF5,
-    ".hdf": DataFormat.HDF5,
-    ".emd": DataFormat.HDF5,
-    ".nxs": DataFormat.HDF5,
-    ".npy": DataFormat.NPY,
-    ".zarr": DataFormat.ZARR,
-    ".mib": DataFormat.MIB,
-    ".hdr": DataFormat.MIB,
-}
+_SUFFIXES = {**DATA_SUFFIXES, ".hdr": DataFormat.MIB}
 _ZARR_MARKERS = ("zarr.json", ".zgroup", ".zarray")
 NOMINAL_NAME = "positions_nominal"
 TRUE_NAME = "positions_true"

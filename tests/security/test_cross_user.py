@@ -14,7 +14,6 @@ from __future__ import annotations
 import base64
 import hashlib
 import io
-import os
 import re
 import sys
 import time
@@ -27,7 +26,7 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from _postgres import PostgresServer, PostgresUnavailable, start_server
+from _postgres import PostgresServer, server_for_tests
 from fastapi.routing import iter_route_contexts
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "service"))
@@ -286,14 +285,8 @@ def _same_shape(a: tuple[int, str, str], b: tuple[int, str, str], ids: list[str]
 
 @pytest.fixture(scope="module")
 def postgres() -> Iterator[PostgresServer]:
-    try:
-        server = start_server()
-    except PostgresUnavailable as exc:
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"PostgreSQL is required in CI: {exc}")
-        pytest.skip(f"PostgreSQL not available: {exc}")
-    yield server
-    server.stop()
+    with server_for_tests() as server:
+        yield server
 
 
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import sqlite3
 import sys
 from collections.abc import Callable, Iterator
@@ -17,7 +16,7 @@ _TESTS = str(Path(__file__).resolve().parents[1])
 if _TESTS not in sys.path:
     sys.path.insert(0, _TESTS)
 
-from _postgres import PostgresServer, PostgresUnavailable, start_server  # noqa: E402
+from _postgres import PostgresServer, server_for_tests  # noqa: E402
 
 BACKENDS = ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]
 
@@ -25,14 +24,17 @@ BACKENDS = ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]
 @pytest.fixture(scope="session")
 def postgres_server() -> Iterator[PostgresServer]:
     """A throw-away PostgreSQL server for the whole session (skipped if none; fails in CI)."""
-    try:
-        server = start_server()
-    except PostgresUnavailable as exc:
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"PostgreSQL is required in CI: {exc}")
-        pytest.skip(f"PostgreSQL not available: {exc}")
-    yield server
-    server.stop()
+    with server_for_tests() as server:
+        yield server
+
+
+@pytest.fixture
+def sqlite_db(tmp_path: Path) -> Iterator[tuple[str, JobStore]]:
+    """A new SQLite job store: its URL and an open connection (closed afterwards)."""
+    url = f"sqlite://{tmp_path / 'jobs.db'}"
+    store = open_store(url)
+    yield url, store
+    store.close()
 
 
 @pytest.fixture(params=BACKENDS)

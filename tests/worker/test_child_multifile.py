@@ -13,7 +13,7 @@ import pytest
 
 from worker._protocol import ChildExit, ChildSpec
 from worker.child import run_job
-from worker.store import ErrorKind, Job, JobStatus, open_store
+from worker.store import ErrorKind, Job, JobStatus
 
 _spec = importlib.util.spec_from_file_location(
     "_merlin_writers", Path(__file__).parents[1] / "core" / "test_io_formats_merlin.py"
@@ -36,14 +36,6 @@ def merlin_sim():
     return frames, sim.to_config().model_dump(mode="json")["experiment"]
 
 
-@pytest.fixture
-def db(tmp_path: Path):
-    url = f"sqlite://{tmp_path / 'jobs.db'}"
-    store = open_store(url)
-    yield url, store
-    store.close()
-
-
 def _write_pair(folder: Path, frames: np.ndarray, per_trigger: int = 8) -> tuple[Path, Path]:
     folder.mkdir(parents=True, exist_ok=True)
     mib = _merlin.write_mib(folder / "scan.mib", frames)
@@ -63,8 +55,8 @@ def _entry(path: Path, role: str | None) -> dict:
     return entry
 
 
-def _run(db, files: list[dict], experiment: dict, storage: Path) -> Job:
-    url, store = db
+def _run(sqlite_db, files: list[dict], experiment: dict, storage: Path) -> Job:
+    url, store = sqlite_db
     dataset = store.create_dataset("alice", "merlin", files)
     store.update_dataset(dataset.id, "ready", info={"format": "mib"})
     config = {
@@ -79,13 +71,13 @@ def _run(db, files: list[dict], experiment: dict, storage: Path) -> Job:
     return store.get_job(job.id)
 
 
-def test_the_data_file_is_loaded_wherever_it_is_listed(db, merlin_sim, tmp_path):
+def test_the_data_file_is_loaded_wherever_it_is_listed(sqlite_db, merlin_sim, tmp_path):
     frames, experiment = merlin_sim
     mib, hdr = _write_pair(tmp_path / "ds", frames)
     note = tmp_path / "ds" / "notes.txt"
     note.write_text("beam current 5 pA")
     files = [_entry(hdr, "header"), _entry(note, "companion"), _entry(mib, "data")]
-    job = _run(db, files, experiment, tmp_path / "storage")
+    job = _run(sqlite_db, files, experiment, tmp_path / "storage")
     assert job.status is JobStatus.SUCCEEDED, job.error
     import zarr
 
@@ -94,10 +86,12 @@ def test_the_data_file_is_loaded_wherever_it_is_listed(db, merlin_sim, tmp_path)
     assert group["positions/nominal"].shape == (64, 2)  # the 8 x 8 scan the .hdr gives
 
 
-def test_an_hdr_beside_the_data_file_that_is_not_declared_is_not_read(db, merlin_sim, tmp_path):
+def test_an_hdr_beside_the_data_file_that_is_not_declared_is_not_read(
+    sqlite_db, merlin_sim, tmp_path
+):
     frames, experiment = merlin_sim
     mib, _ = _write_pair(tmp_path / "ds", frames)
-    job = _run(db, [_entry(mib, "data")], experiment, tmp_path / "storage")
+    job = _run(sqlite_db, [_entry(mib, "data")], experiment, tmp_path / "storage")
     assert job.status is JobStatus.FAILED
     assert job.error.kind == ErrorKind.USER_ERROR
     assert "'scan.hdr'" in job.error.detail
@@ -105,11 +99,11 @@ def test_an_hdr_beside_the_data_file_that_is_not_declared_is_not_read(db, merlin
     assert str(tmp_path) not in job.error.detail
 
 
-def test_a_declared_header_that_is_not_one_fails_naming_it(db, merlin_sim, tmp_path):
+def test_a_declared_header_that_is_not_one_fails_naming_it(sqlite_db, merlin_sim, tmp_path):
     frames, experiment = merlin_sim
     mib, hdr = _write_pair(tmp_path / "ds", frames)
     hdr.write_bytes(b"not a header at all")
-    job = _run(db, [_entry(mib, "data"), _entry(hdr, "header")], experiment, tmp_path / "s")
+    job = _run(sqlite_db, [_entry(mib, "data"), _entry(hdr, "header")], experiment, tmp_path / "s")
     assert job.status is JobStatus.FAILED
     assert job.error.kind == ErrorKind.USER_ERROR
     assert "'scan.hdr' does not start with 'HDR'" in job.error.detail
