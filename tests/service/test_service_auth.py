@@ -149,10 +149,13 @@ def test_a_revoked_token_is_refused_on_the_next_request(authed, tokens):
 
 
 def test_an_expired_token_is_refused_saying_so(authed):
-    token = authed.store.create_token("carol", expires_in_s=0.5)
+    token = authed.store.create_token("carol", expires_in_s=5.0)  # a loaded machine's margin
     with authed.client(token) as carol:
         assert carol.get("/v1/jobs").status_code == 200
-        time.sleep(0.6)
+        deadline = time.monotonic() + 60  # a hang guard: wait for the expiry, not a set time
+        while authed.store.user_for_token(token) is not None:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
         r = carol.get("/v1/jobs")
     assert r.status_code == 401
     detail = r.json()["detail"]

@@ -8,6 +8,7 @@ from __future__ import annotations
 import base64
 import json
 import re
+import sqlite3
 import stat
 import time
 from collections.abc import Iterator
@@ -18,7 +19,7 @@ import httpx
 import pytest
 from _service_testkit import LiveServer, live_server, ready_dataset, run_as_worker, submit
 
-from service.sessions import COOKIE, ENDED_FILE, KEY_FILE
+from service.sessions import COOKIE, ENDED_FILE, KEY_FILE, SessionKeeper
 from worker.store import JobStatus, TokenStatus
 
 _CSRF = re.compile(r'name="csrf" value="([^"]+)"')
@@ -165,14 +166,20 @@ def test_the_cookie_never_outlives_its_token(authed):
 
 
 def test_the_session_lifetime_setting_is_enforced_by_the_server(tmp_path):
+    # No clock is waited on: the lifetime is read from the signed cookie, and the server's
+    # refusal of an expired session is shown with a cookie signed (with the server's own
+    # key) as issued an hour ago.
     tokens = {"alice": ""}
-    with live_server(tmp_path / "storage", tokens=tokens, ui_session_s=1) as server:
+    with live_server(tmp_path / "storage", tokens=tokens, ui_session_s=600) as server:
         with _browser(server) as browser:
             value = _set_cookie(_sign_in(server, browser, tokens["alice"]))["value"]
+        claims = _payload(value)
+        assert claims["exp"] - claims["iat"] == 600
+        keeper = SessionKeeper(server.storage / KEY_FILE, server.storage / ENDED_FILE)
+        stale, _ = keeper.issue("alice", claims["t"], 600, None, now=time.time() - 3600)
         with _browser(server) as copy:  # a client that ignores Max-Age
             assert copy.get("/ui/jobs", headers=_cookie_header(value)).status_code == 200
-            time.sleep(1.2)
-            late = copy.get("/ui/jobs", headers=_cookie_header(value))
+            late = copy.get("/ui/jobs", headers=_cookie_header(stale))
     assert late.status_code == 401
     assert "session expired" in late.text
 
@@ -388,11 +395,17 @@ def test_revoking_the_token_ends_its_sessions_at_once(authed, tokens, jobs):
 
 
 def test_an_expiring_tokens_session_ends_when_the_token_expires(authed):
-    short = authed.store.create_token("carol", expires_in_s=1.5)
-    with _signed_in(authed, short) as carol:
+    # No clock is waited on: once signed in, the token's expiry is moved into the past in the
+    # store itself (SQLite keeps microseconds since the epoch), as time would.
+    token = authed.store.create_token("carol", expires_in_s=3600)
+    with _signed_in(authed, token) as carol:
         assert carol.get("/ui/jobs").status_code == 200
         value = carol.cookies.get(COOKIE)
-    time.sleep(1.7)
+    past_us = int((time.time() - 1) * 1e6)
+    with sqlite3.connect(authed.storage / "icgd.db") as db:
+        db.execute(
+            "UPDATE tokens SET expires = ? WHERE id = ?", (past_us, authed.store.token_id(token))
+        )
     with _browser(authed, headers=_cookie_header(value)) as late:
         page = late.get("/ui/jobs")
     assert page.status_code == 401

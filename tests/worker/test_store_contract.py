@@ -496,14 +496,16 @@ def test_revoked_token_is_refused_at_once_and_still_counts(store: JobStore) -> N
 
 
 def test_expired_token_is_refused_and_still_counts(store: JobStore) -> None:
-    token = store.create_token("alice", expires_in_s=0.2)
+    token = store.create_token("alice", expires_in_s=5.0)  # long enough for a loaded machine
     forever = store.create_token("bob")
     info = store.authenticate(token)
     assert info.status is TokenStatus.LIVE
-    assert timedelta(seconds=0.1) < info.expires - info.created <= timedelta(seconds=0.2)
+    assert timedelta(seconds=4.9) < info.expires - info.created <= timedelta(seconds=5.0)
     assert store.user_for_token(token) == "alice"
-    time.sleep(0.3)
-    assert store.user_for_token(token) is None
+    deadline = time.monotonic() + 60  # a hang guard: wait for the expiry, not a set time
+    while store.user_for_token(token) is not None:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
     expired = store.authenticate(token)
     assert (expired.status, expired.user) == (TokenStatus.EXPIRED, "alice")
     assert expired.last_used == info.last_used  # a refused token records no use
