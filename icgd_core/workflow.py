@@ -193,21 +193,36 @@ class _Run:
         pieces = 1 + max(0, stage_iteration) // line.pieces_every
         return min(pieces, line.max_pieces or max(1, self.scan_shape[1] // 2))
 
-    def _unclaimed(self, field_A: np.ndarray, positions_A: np.ndarray, pieces: int) -> np.ndarray:
-        """What of a shift field ``(N, 2)`` no enabled constraint class (unweighted) explains."""
+    def _classes(
+        self, field_A: np.ndarray, positions_A: np.ndarray, pieces: int, affine_weight: float
+    ) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The enabled constraint classes of a shift field ``(N, 2)``, each fitted to what the
+        classes before it left: the affine fit (at ``affine_weight``; none when disabled) and
+        the unweighted affine, line and LPF components, then what none of them explains."""
         cfg = self.config
         residual = field_A
+        fit = None
+        affine = np.zeros_like(field_A)
+        line = np.zeros_like(field_A)
+        lpf = np.zeros_like(field_A)
         if cfg.affine.enabled:
             centre = positions_A.mean(axis=0)
-            fit = affine_component(residual, positions_A, centre, 1.0)
-            residual = residual - affine_field(positions_A, centre, fit.matrix)
+            fit = affine_component(residual, positions_A, centre, affine_weight)
+            affine = affine_field(positions_A, centre, fit.matrix)
+            residual = residual - affine
         if cfg.line.enabled:
-            residual = residual - line_component(residual, self.scan_shape, pieces, 1.0)
+            line = line_component(residual, self.scan_shape, pieces, 1.0)
+            residual = residual - line
         if cfg.lpf.enabled:
-            residual = residual - lpf_component(
+            lpf = lpf_component(
                 residual, self.scan_shape, cfg.experiment.scan_step_A, self._k_cut()
             )
-        return residual
+            residual = residual - lpf
+        return fit, affine, line, lpf, residual
+
+    def _unclaimed(self, field_A: np.ndarray, positions_A: np.ndarray, pieces: int) -> np.ndarray:
+        """What of a shift field ``(N, 2)`` no enabled constraint class (unweighted) explains."""
+        return self._classes(field_A, positions_A, pieces, 1.0)[-1]
 
     def _noise_aware(self) -> bool:
         """Whether the jitter is shrunk at C (``positions.noise_prior``, ``icgd``, counted data)."""
@@ -221,7 +236,8 @@ class _Run:
         ``w = s² / (s² + κ v)`` (:mod:`icgd_core.constraints.noise`); ``v`` from EQ5's Σ|g|²
         at the positions and object of C."""
         probe = epie_iteration(
-            self.plan, self.state, rng=np.random.default_rng(0), update_object=False,
+            self.plan, self.state, rng=np.random.default_rng((self.config.seed, 2)),
+            update_object=False,
             update_probe=False, position_step=self.config.positions,
         )
         s = self.config.schedule
@@ -235,30 +251,13 @@ class _Run:
         """Stage 2 (``icgd``): split the raw GD shifts into the constrained classes."""
         cfg = self.config
         positions = self.state.positions_A
-        centre = positions.mean(axis=0)
-        residual = d
+        fit, affine, line, d_lpf, residual = self._classes(
+            d, positions, self._pieces(stage_iteration), cfg.affine.weight
+        )
+        d_aff = np.zeros_like(d) if fit is None else fit.shift_A
+        d_line = cfg.line.weight * line if cfg.line.enabled else line
         # What a weight below 1 leaves of a fitted class, for the remainder to carry.
-        left = np.zeros_like(d)
-        d_aff = np.zeros_like(d)
-        d_line = np.zeros_like(d)
-        d_lpf = np.zeros_like(d)
-        if cfg.affine.enabled:
-            fit = affine_component(residual, positions, centre, cfg.affine.weight)
-            d_aff = fit.shift_A
-            unweighted = affine_field(positions, centre, fit.matrix)
-            left += max(0.0, 1.0 - cfg.affine.weight) * unweighted
-            residual = residual - unweighted
-        if cfg.line.enabled:
-            pieces = self._pieces(stage_iteration)
-            unweighted = line_component(residual, self.scan_shape, pieces, 1.0)
-            d_line = cfg.line.weight * unweighted
-            left += max(0.0, 1.0 - cfg.line.weight) * unweighted
-            residual = residual - unweighted
-        if cfg.lpf.enabled:
-            d_lpf = lpf_component(
-                residual, self.scan_shape, cfg.experiment.scan_step_A, self._k_cut()
-            )
-            residual = residual - d_lpf
+        left = max(0.0, 1.0 - cfg.affine.weight) * affine + max(0.0, 1.0 - cfg.line.weight) * line
         remainder_policy = cfg.positions.stage2_remainder
         if remainder_policy is Stage2Remainder.APPLY:
             # Every part of the GD step moves at least as far as plain GD would move it.

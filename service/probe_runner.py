@@ -248,7 +248,7 @@ def _probe(request: dict[str, Any]) -> dict[str, Any]:
         return {"memory": True}
     except Exception as exc:  # a reader's bug or a file no reader expected: the user's file
         print(f"probe: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return {"reason": f"{path}: the file cannot be read ({exc}); check its format"}
+        return {"reason": f"{path}: the file cannot be read; check its format (and data.*)"}
     return {"info": _jsonable(info.as_dict())}
 
 

@@ -58,8 +58,9 @@ def _list_datasets(f) -> list[str]:
     found: list[str] = []
 
     def visit(name, obj):
-        if isinstance(obj, h5py.Dataset) and len(found) < _MAX_LISTED:
+        if isinstance(obj, h5py.Dataset):
             found.append(f"/{name} {tuple(obj.shape)} {obj.dtype}")
+        return True if len(found) >= _MAX_LISTED else None  # True stops the walk
 
     f.visititems(visit)
     return found

@@ -139,6 +139,7 @@ def _stored(store: ConfinedStore, array_path: str) -> tuple[int, int]:
     top = store.confined_path(array_path)
     files = size = 0
     seen: set[Path] = set()
+    counted: set[Path] = set()  # a chunk linked under many names is stored once
     pending = [top]
     while pending:
         folder = pending.pop()
@@ -153,8 +154,12 @@ def _stored(store: ConfinedStore, array_path: str) -> tuple[int, int]:
                 if real.is_dir():
                     pending.append(real)
                 elif real.is_file() and entry.name not in _METADATA_NAMES:
+                    stored = real.resolve()
+                    if stored in counted:
+                        continue
+                    counted.add(stored)
                     files += 1
-                    size += real.stat().st_size
+                    size += stored.stat().st_size
     return files, size
 
 

@@ -7,6 +7,7 @@ and ``load_dataset`` (the job). Files that aim at data outside themselves point 
 secret beside them; the secret's path and bytes must appear nowhere in what comes back.
 """
 
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -242,6 +243,20 @@ def test_zarr_declaring_more_than_it_stores_is_refused(tmp_path):
     _refused(store, data, "none of its chunks was written", "declares 4.0 GiB")
     arr[0] = 1.0  # one chunk of 1024 written: 4 GiB declared over a few hundred bytes
     _refused(store, data, "more than 1000:1", "in 1 chunk files")
+
+
+def test_zarr_chunks_linked_to_one_file_count_once(tmp_path):
+    # Symlinks that stay inside the store may not multiply what it seems to store: 1023 names
+    # linked to the one written chunk still store one chunk's bytes.
+    store = tmp_path / "bomb.zarr"
+    arr = zarr_declaring_more(store)
+    arr[0] = 1.0
+    written = store / "c" / "0" / "0" / "0"  # chunk (0, 0, 0) of a (1024, 1, 1) chunk grid
+    assert written.is_file()
+    for i in range(1, 1024):
+        (store / "c" / str(i) / "0").mkdir(parents=True)
+        os.symlink("../../0/0/0", store / "c" / str(i) / "0" / "0")
+    _refused(store, DataConfig(scan_shape=(256, 256)), "more than 1000:1", "in 1 chunk files")
 
 
 # ---- .npy headers -----------------------------------------------------------------------------

@@ -33,19 +33,20 @@ def test_head_completes_a_fully_received_upload(live, tmp_path):
         r = c.head(doc["files"][0]["upload_url"], headers=TUS)
         assert r.status_code == 200
         assert r.headers["Upload-Offset"] == str(len(data))
-        final = wait_dataset(c, doc["id"])
-    assert final["status"] == "ready", final["reason"]
-    assert live.store.get_upload(upload_id).completed is not None
+        # the upload is complete once the HEAD is answered: before any GET, which completes too
+        assert live.store.get_upload(upload_id).completed is not None
+        assert _wait_status(live.store, doc["id"], ("ready", "invalid")) == "ready"
 
 
 def test_an_empty_patch_at_the_end_completes_it(live, tmp_path):
     data = h5_bytes(tmp_path, datacube())
     with live.client() as c:
         doc = declare(c, {"scan.h5": data})
-        _store_without_completing(live.store, doc["id"], data)
+        upload_id = _store_without_completing(live.store, doc["id"], data)
         r = patch(c, doc["files"][0]["upload_url"], len(data), b"")
         assert r.status_code == 204, r.text
-        assert wait_dataset(c, doc["id"])["status"] == "ready"
+        assert live.store.get_upload(upload_id).completed is not None  # no GET has run yet
+        assert _wait_status(live.store, doc["id"], ("ready", "invalid")) == "ready"
 
 
 def test_get_dataset_completes_it(live, tmp_path):

@@ -71,7 +71,9 @@ def test_a_cancel_is_honoured_while_the_dataset_loads(
     assert job.status is JobStatus.CANCELLED
     assert job.result_path is None
     assert not (tmp_path / "s" / "jobs" / job.id / "results.zarr").exists()
-    assert len(reads) < 8  # the loader stopped before the last block
+    # honoured inside the loader's block loop: after its first block, before its last (a child
+    # that refused before loading would read none)
+    assert 1 <= len(reads) < 8
 
 
 def test_without_a_cancel_the_loader_reads_every_block(
