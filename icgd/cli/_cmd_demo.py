@@ -156,8 +156,8 @@ class _DemoError(RuntimeError):
 def _simulate(plan: DemoPlan, path: Path):
     import numpy as np
 
-    from icgd_core.io import write_simulation_h5
     from icgd_core.simulate import ErrorCase, SimulationParams, simulate
+    from icgd_core.simulate.writer import write_simulation_h5
 
     params = SimulationParams(
         scan_shape=plan.scan_shape,

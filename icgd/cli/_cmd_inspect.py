@@ -23,7 +23,11 @@ def register(subparsers) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument(
-        "files", nargs="+", type=Path, metavar="FILE", help=".h5/.emd, .npy, .zarr, .mib/.hdr"
+        "files",
+        nargs="+",
+        type=Path,
+        metavar="FILE",
+        help=".h5/.emd/.nxs, .npy, .zarr, .mib/.hdr, EMPAD .xml, .tif, .dm3/.dm4",
     )
     parser.add_argument("--json", action="store_true", help="one JSON document (a list)")
     parser.add_argument(

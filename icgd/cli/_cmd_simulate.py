@@ -80,8 +80,8 @@ def _run(args) -> int:
     import numpy as np
 
     from icgd.cli import EXIT_OK, EXIT_USAGE
-    from icgd_core.io import write_simulation_h5
     from icgd_core.simulate import CrystalParams, ErrorCase, SimulationParams, simulate
+    from icgd_core.simulate.writer import write_simulation_h5
 
     try:
         crystal = CrystalParams() if args.column_sigma is None else CrystalParams(

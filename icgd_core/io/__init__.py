@@ -1,4 +1,6 @@
-"""Dataset I/O: probe and load HDF5/EMD, .npy, zarr and Merlin .mib files; write simulations.
+"""Dataset I/O: probe and load HDF5/EMD (DECTRIS NeXus, Velox), .npy, zarr, Merlin .mib, EMPAD,
+TIFF stacks and Gatan DM3/DM4 files. (Simulations are written by
+:mod:`icgd_core.simulate.writer`, so that this package never imports the simulator.)
 
 Every reader raises :class:`DatasetError` with a message that names the file, the dataset or
 byte offset, and the fix. Uploads are hostile until proven otherwise: no reader opens a file
@@ -15,9 +17,8 @@ is refused; ``data.detector_transform`` reorients every frame on load, before cr
 from icgd_core.config import AxisOrder, DetectorTransform
 from icgd_core.io.errors import DatasetError
 from icgd_core.io.fileset import FileRole, FileSetError, assign_roles, check_fileset, data_file
-from icgd_core.io.hdf5 import write_simulation_h5
 from icgd_core.io.layout import apply_detector_transform
-from icgd_core.io.load import Dataset, check_values, dataset_from_simulation, load_dataset
+from icgd_core.io.load import Dataset, check_values, load_dataset
 from icgd_core.io.metadata import read_metadata
 from icgd_core.io.mib import parse_hdr
 from icgd_core.io.positions import raster_positions, rotation_matrix, scan_indices
@@ -36,7 +37,6 @@ __all__ = [
     "check_fileset",
     "check_values",
     "data_file",
-    "dataset_from_simulation",
     "detect_format",
     "load_dataset",
     "parse_hdr",
@@ -45,5 +45,4 @@ __all__ = [
     "read_metadata",
     "rotation_matrix",
     "scan_indices",
-    "write_simulation_h5",
 ]

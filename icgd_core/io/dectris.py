@@ -28,7 +28,6 @@ the order of their numbers. A master holds no scan shape unless ``ntrigger`` > 1
 
 from __future__ import annotations
 
-import math
 import os
 import re
 from dataclasses import dataclass
@@ -37,14 +36,23 @@ from pathlib import Path
 import numpy as np
 
 from icgd_core.config import AxisOrder, DataConfig, DataFormat
+from icgd_core.io._dectris_meta import (
+    declared_scan_shape,
+    describe_master,
+    energy_from_wavelength_eV,
+)
+from icgd_core.io._hdf5_meta import as_number, small_attr
+from icgd_core.io._hdf5_vet import check_filters, h5py_module, outside_error, vetted_object
 from icgd_core.io._source import FrameSource
 from icgd_core.io.errors import DatasetError
+from icgd_core.io.hdf5 import HDF5_SIGNATURE, filter_error, open_file, reads_dectris_master
 from icgd_core.io.layout import resolve_axis_order
 
 __all__ = [
     "DATA_LINK",
     "MASTER_DATA_GROUP",
     "MasterLink",
+    "energy_from_wavelength_eV",
     "is_master_name",
     "master_links",
     "open_dectris",
@@ -58,13 +66,6 @@ DATA_LINK = re.compile(r"^data_(\d{6})$")
 _MASTER_NAME = re.compile(r"^(?P<series>.+)_master\.h5$", re.IGNORECASE)
 _DATA_NAME = re.compile(r"^(?P<series>.+)_data_(?P<n>\d{6})\.h5$", re.IGNORECASE)
 _MAX_DATA_FILES = 100_000
-_MAX_SCALAR_VALUES = 64
-_HC_EV_A = 12398.419843320026  # h c in eV Å
-_MC2_EV = 510998.95000  # electron rest energy in eV
-_LENGTH_M = {"m": 1.0, "mm": 1e-3, "um": 1e-6, "µm": 1e-6, "micron": 1e-6, "nm": 1e-9}
-_WAVELENGTH_A = {"a": 1.0, "å": 1.0, "angstrom": 1.0, "angstroms": 1.0, "nm": 10.0, "m": 1e10,
-                 "pm": 0.01}  # fmt: skip
-_TIME_S = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "µs": 1e-6, "ns": 1e-9}
 
 
 def is_master_name(name: str) -> bool:
@@ -93,9 +94,7 @@ class MasterLink:
 
 
 def _h5py():
-    from icgd_core.io.hdf5 import _h5py
-
-    return _h5py()
+    return h5py_module()
 
 
 def is_master(f) -> bool:
@@ -115,9 +114,7 @@ def is_master(f) -> bool:
 
 
 def _refuse_link(path: str, link: str, target: str, why: str) -> DatasetError:
-    from icgd_core.io.hdf5 import _outside
-
-    return _outside(
+    return outside_error(
         path,
         link,
         f"'{link}' is an external link to '{target}', which {why}; a DECTRIS master is read "
@@ -187,13 +184,11 @@ def data_file_path(master: str | Path, link: MasterLink) -> Path:
 def master_links(path: str | Path) -> list[MasterLink] | None:
     """The data links of the DECTRIS master at ``path`` in order (each target name checked to
     be a plain name), or none when ``path`` is no DECTRIS master. Never opens a data file."""
-    from icgd_core.io.hdf5 import HDF5_SIGNATURE, _open_file
-
     path = str(path)
     with open(path, "rb") as fh:
         if fh.read(8) != HDF5_SIGNATURE:
             return None
-    f, fh = _open_file(path)
+    f, fh = open_file(path)
     try:
         return _links(f, path) if is_master(f) else None
     finally:
@@ -204,15 +199,13 @@ def master_links(path: str | Path) -> list[MasterLink] | None:
 def reader_links(path: str | Path, data: DataConfig) -> list[MasterLink] | None:
     """The data links the HDF5 reader follows when it reads ``path`` with ``data`` (none when
     it does not read it as a DECTRIS master). Never opens a data file."""
-    from icgd_core.io.hdf5 import HDF5_SIGNATURE, _open_file, _reads_dectris_master
-
     path = str(path)
     with open(path, "rb") as fh:
         if fh.read(8) != HDF5_SIGNATURE:
             return None
-    f, fh = _open_file(path)
+    f, fh = open_file(path)
     try:
-        return _links(f, path) if _reads_dectris_master(f, data) else None
+        return _links(f, path) if reads_dectris_master(f, data) else None
     finally:
         f.close()
         fh.close()
@@ -234,24 +227,22 @@ def _where(part_file: Path | None, master: str) -> str:
 def _open_part(f, master: str, link: MasterLink):
     """``(dataset, closer)`` of one link: the dataset in its data file (opened here, vetted like
     an upload) or in the master itself."""
-    from icgd_core.io.hdf5 import _check_filters, _open_file, _vetted_object
-
     h5py = _h5py()
     if link.file_name is None:
-        obj = _vetted_object(f, link.name, master)
+        obj = vetted_object(f, link.name, master)
         return obj, (lambda: None), None
     file = data_file_path(master, link)
     path = str(file)
-    pf, fh = _open_file(path)
+    pf, fh = open_file(path)
 
     def close() -> None:
         pf.close()
         fh.close()
 
     try:
-        obj = _vetted_object(pf, link.object_path, path)
+        obj = vetted_object(pf, link.object_path, path)
         if obj is not None and isinstance(obj, h5py.Dataset):
-            _check_filters(obj, link.object_path, path)
+            check_filters(obj, link.object_path, path)
         return obj, close, file
     except BaseException:
         close()
@@ -285,10 +276,8 @@ def _describe_part(f, master: str, link: MasterLink) -> tuple[_Part, tuple[int, 
 
 
 def _image_numbers(obj) -> tuple[int, int] | None:
-    from icgd_core.io.hdf5 import _number, _small_attr
-
-    low = _number(_small_attr(obj, "image_nr_low"))
-    high = _number(_small_attr(obj, "image_nr_high"))
+    low = as_number(small_attr(obj, "image_nr_low"))
+    high = as_number(small_attr(obj, "image_nr_high"))
     if low is None or high is None:
         return None
     return int(low), int(high)
@@ -385,8 +374,6 @@ def open_dectris(path: str, data: DataConfig, f, close_master) -> FrameSource:
             cache[k] = (obj, close, file)
         return cache[k][0], cache[k][2]
 
-    from icgd_core.io.hdf5 import filter_error
-
     def read_frames(start: int, stop: int) -> np.ndarray:
         out = np.empty((max(0, stop - start), ky, kx), dtype=parts[0].dtype)
         k = int(np.searchsorted(starts, start, side="right")) - 1
@@ -433,141 +420,7 @@ def open_dectris(path: str, data: DataConfig, f, close_master) -> FrameSource:
         size_bytes=size,
         axis_order=order,
         detector_transform=data.detector_transform,
-        declared_scan_shape=_declared_scan_shape(f, path, n_frames),
+        declared_scan_shape=declared_scan_shape(f, path, n_frames),
         declared_scan_source="DECTRIS master (ntrigger × nimages)",
-        describe=lambda: _describe(f, path, parts),
+        describe=lambda: describe_master(f, path, parts),
     )
-
-
-# ---- metadata -----------------------------------------------------------------------------------
-_DETECTOR = "/entry/instrument/detector"
-_SPECIFIC = f"{_DETECTOR}/detectorSpecific"
-
-
-def _scalar(f, name: str, path: str):
-    """``(value, units)`` of the small dataset at ``name`` of the master (text decoded), or
-    ``(None, None)`` when absent or not a setting."""
-    from icgd_core.io.hdf5 import _small_attr, _vetted_object
-
-    h5py = _h5py()
-    try:
-        obj = _vetted_object(f, name, path)
-    except DatasetError:
-        raise
-    except Exception:  # an unreadable object says nothing
-        return None, None
-    if not isinstance(obj, h5py.Dataset) or math.prod(obj.shape or ()) > _MAX_SCALAR_VALUES:
-        return None, None
-    try:
-        value = obj[()]
-    except Exception:
-        return None, None
-    if isinstance(value, bytes):
-        value = value.decode("utf-8", "replace")
-    elif isinstance(value, np.ndarray):
-        if value.dtype.kind in "SO":
-            value = [v.decode("utf-8", "replace") if isinstance(v, bytes) else v
-                     for v in value.ravel()]  # fmt: skip
-            value = value[0] if len(value) == 1 else value
-        else:
-            value = value.item() if value.size == 1 else value.tolist()
-    elif isinstance(value, np.generic):
-        value = value.item()
-    units = _small_attr(obj, "units")
-    return value, units if isinstance(units, str) else None
-
-
-def _in_unit(value, units: str | None, table: dict[str, float], default: str) -> float | None:
-    from icgd_core.io.hdf5 import _number
-
-    number = _number(value)
-    if number is None:
-        return None
-    factor = table.get(re.sub(r"[\s\[\]_]", "", (units or default).lower()))
-    return None if factor is None else number * factor
-
-
-def energy_from_wavelength_eV(wavelength_A: float) -> float:
-    """The electron energy (eV) of the relativistic wavelength ``wavelength_A`` (Å)."""
-    pc = _HC_EV_A / wavelength_A
-    return math.sqrt(_MC2_EV**2 + pc**2) - _MC2_EV
-
-
-def _int(f, name: str, path: str) -> int | None:
-    value, _ = _scalar(f, name, path)
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return None
-    return int(value) if math.isfinite(value) and value == int(value) else None
-
-
-def _declared_scan_shape(f, path: str, n_frames: int) -> tuple[int, int] | None:
-    ntrigger = _int(f, f"{_SPECIFIC}/ntrigger", path)
-    nimages = _int(f, f"{_SPECIFIC}/nimages", path)
-    if ntrigger and nimages and ntrigger > 1 and nimages > 1 and ntrigger * nimages == n_frames:
-        return ntrigger, nimages
-    return None
-
-
-def _describe(f, path: str, parts: list[_Part]) -> dict:
-    found: dict = {}
-    header: dict = {}
-    for key, name in (
-        ("incident_wavelength", "/entry/instrument/beam/incident_wavelength"),
-        ("description", f"{_DETECTOR}/description"),
-        ("detector_number", f"{_DETECTOR}/detector_number"),
-        ("x_pixel_size", f"{_DETECTOR}/x_pixel_size"),
-        ("y_pixel_size", f"{_DETECTOR}/y_pixel_size"),
-        ("detector_distance", f"{_DETECTOR}/detector_distance"),
-        ("count_time", f"{_DETECTOR}/count_time"),
-        ("frame_time", f"{_DETECTOR}/frame_time"),
-        ("beam_center_x", f"{_DETECTOR}/beam_center_x"),
-        ("beam_center_y", f"{_DETECTOR}/beam_center_y"),
-        ("bit_depth_image", f"{_DETECTOR}/bit_depth_image"),
-        ("sensor_material", f"{_DETECTOR}/sensor_material"),
-        ("sensor_thickness", f"{_DETECTOR}/sensor_thickness"),
-        ("x_pixels_in_detector", f"{_SPECIFIC}/x_pixels_in_detector"),
-        ("y_pixels_in_detector", f"{_SPECIFIC}/y_pixels_in_detector"),
-        ("nimages", f"{_SPECIFIC}/nimages"),
-        ("ntrigger", f"{_SPECIFIC}/ntrigger"),
-        ("software_version", f"{_SPECIFIC}/software_version"),
-    ):
-        value, units = _scalar(f, name, path)
-        if value is None:
-            continue
-        header[key] = value if units is None else {"value": value, "units": units}
-        if key == "incident_wavelength":
-            wavelength = _in_unit(value, units, _WAVELENGTH_A, "angstrom")
-            if wavelength is not None and wavelength > 0:
-                found["wavelength_A"] = wavelength
-                found["energy_eV"] = energy_from_wavelength_eV(wavelength)
-        elif key in ("x_pixel_size", "y_pixel_size"):
-            size = _in_unit(value, units, _LENGTH_M, "m")
-            if size is not None and size > 0:
-                found[f"detector_{key}_um"] = size * 1e6
-        elif key == "detector_distance":
-            distance = _in_unit(value, units, _LENGTH_M, "m")
-            if distance is not None and distance > 0:
-                found["camera_length_mm"] = distance * 1e3
-        elif key in ("count_time", "frame_time"):
-            seconds = _in_unit(value, units, _TIME_S, "s")
-            if seconds is not None and seconds > 0:
-                found[f"{key}_s"] = seconds
-        elif key == "description" and isinstance(value, str):
-            found["detector"] = value
-        elif key in ("x_pixels_in_detector", "y_pixels_in_detector", "bit_depth_image"):
-            if isinstance(value, int):
-                found[key] = value
-        elif key in ("beam_center_x", "beam_center_y"):
-            number = _in_unit(value, units, {"pixel": 1.0, "pixels": 1.0, "px": 1.0}, "px")
-            if number is not None:
-                found[f"{key}_px"] = number
-    pixel = found.get("detector_x_pixel_size_um")
-    distance = found.get("camera_length_mm")
-    if pixel is not None and distance is not None:
-        found["detector_pixel_mrad"] = (pixel * 1e-3) / distance * 1e3  # mm / mm → mrad
-        header["detector_pixel_mrad_from"] = "x_pixel_size / detector_distance"
-    header["data_files"] = [
-        {"link": p.link.name, "file": p.link.file_name, "frames": p.n_frames} for p in parts
-    ]
-    layout = {"order": AxisOrder.FRAMES_FIRST.value, "source": "DECTRIS master: a frame stack"}
-    return {"metadata": found, "header": {"dectris": header}, "layout": layout}

@@ -20,7 +20,6 @@ declare no DOCTYPE or entity.
 
 from __future__ import annotations
 
-import enum
 import math
 import os
 import re
@@ -31,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from icgd_core.config import AxisOrder, DataConfig
+from icgd_core.io._reader_format import ReaderFormat
 from icgd_core.io._source import FrameSource
 from icgd_core.io.errors import DatasetError
 from icgd_core.io.layout import resolve_axis_order
@@ -51,12 +51,6 @@ EMPAD_FRAME_ROWS = 130  # 128 rows of pixels + 2 rows of metadata
 _DTYPE = np.dtype("<f4")
 _FRAME_BYTES = EMPAD_FRAME_ROWS * EMPAD_PATTERN_SHAPE[1] * _DTYPE.itemsize
 _MAX_XML_BYTES = 1 << 20
-
-
-class ReaderFormat(enum.StrEnum):
-    """Formats read only with ``data.format: auto`` (``DataFormat`` has no member for them)."""
-
-    EMPAD = "empad"
 
 
 def looks_like_empad_xml(head: bytes) -> bool:

@@ -4,15 +4,17 @@ inside the dataset's own files.
 A dataset is a set of files in one folder, each with a role:
 
 - ``data``: the file the readers open (HDF5/EMD, .npy, zarr, Merlin .mib, a DECTRIS
-  ``<series>_master.h5``, an EMPAD ``.xml``). A dataset has exactly one.
+  ``<series>_master.h5``, an EMPAD ``.xml``, TIFF, DM3/DM4; the ``<stem>.hdr`` of a
+  multi-file Merlin acquisition). A dataset has exactly one.
 - ``header``: a file the data file's reader finds beside it by name and reads too. Today: the
   Merlin acquisition header, ``<stem>.hdr`` (or ``.HDR``) beside ``<stem>.mib``, exactly the
   name :func:`icgd_core.io.mib.paired_files` looks for in the same folder.
 - ``companion``: a file kept with the dataset. No reader opens one, except the data files of a
   DECTRIS master (``<series>_data_00000N.h5`` beside ``<series>_master.h5``), which its reader
-  opens through the master's links (:mod:`icgd_core.io.dectris`), and the ``.raw`` an EMPAD
-  ``.xml`` names (:mod:`icgd_core.io.empad`): those are inferred as companions; any other
-  companion is given by the uploader only.
+  opens through the master's links (:mod:`icgd_core.io.dectris`), the ``.raw`` an EMPAD
+  ``.xml`` names (:mod:`icgd_core.io.empad`), and the ``<stem>*.mib`` of a multi-file Merlin
+  acquisition opened through its ``.hdr`` (:mod:`icgd_core.io.mib_reader`): those are inferred
+  as companions; any other companion is given by the uploader only.
 
 :func:`assign_roles` gives every declared file its role from the uploader's roles and the
 names (before a byte is uploaded); a file that would play no role, two data files, a header
@@ -32,6 +34,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from icgd_core.config import DataConfig, DataFormat
+from icgd_core.io._reader_format import ReaderFormat
 from icgd_core.io.dectris import is_master_name, series_data_name
 from icgd_core.io.errors import DatasetError
 
@@ -46,7 +49,7 @@ __all__ = [
     "read_files",
 ]
 
-DATA_SUFFIXES = {
+DATA_SUFFIXES: dict[str, DataFormat | ReaderFormat] = {
     ".h5": DataFormat.HDF5,
     ".hdf5": DataFormat.HDF5,
     ".hdf": DataFormat.HDF5,
@@ -55,6 +58,10 @@ DATA_SUFFIXES = {
     ".npy": DataFormat.NPY,
     ".zarr": DataFormat.ZARR,
     ".mib": DataFormat.MIB,
+    ".tif": ReaderFormat.TIFF,
+    ".tiff": ReaderFormat.TIFF,
+    ".dm3": ReaderFormat.DM,
+    ".dm4": ReaderFormat.DM,
 }
 """File name suffixes (lower-case) that name a data file, and the format they suggest."""
 _HEADER_SUFFIX = ".hdr"
@@ -96,7 +103,7 @@ def _is_header_name(name: str) -> bool:
     return _suffix(name).lower() == _HEADER_SUFFIX
 
 
-def _data_format_by_name(name: str) -> DataFormat | None:
+def _data_format_by_name(name: str) -> DataFormat | ReaderFormat | None:
     return DATA_SUFFIXES.get(_suffix(name).lower())
 
 
@@ -105,10 +112,38 @@ def _is_data_name(name: str) -> bool:
     return _data_format_by_name(name) is not None or _suffix(name).lower() == _EMPAD_XML
 
 
+def _set_member(hdr_name: str, name: str) -> bool:
+    """Whether ``name`` is a ``<stem>*.mib`` of the Merlin ``<stem>.hdr`` ``hdr_name``: a file
+    the reader reads when it opens the .hdr (:func:`icgd_core.io.mib.merlin_files`)."""
+    if not _is_header_name(hdr_name) or _suffix(name).lower() != ".mib":
+        return False
+    stem, folder = PurePosixPath(hdr_name).stem, str(PurePosixPath(hdr_name).parent)
+    return str(PurePosixPath(name).parent) == folder and PurePosixPath(name).name.startswith(stem)
+
+
+def _opens_a_set(hdr_name: str, names: Sequence[str]) -> bool:
+    """Whether the ``.hdr`` ``hdr_name`` is opened as a multi-file acquisition: ``names`` hold
+    a ``<stem>*.mib`` other than its plain ``<stem>.mib`` (whose data file it is the header)."""
+    plain = {_stem_with(hdr_name, s) for s in _MIB_SPELLINGS}
+    return any(_set_member(hdr_name, n) and n not in plain for n in names)
+
+
+def _merlin_set_header(names: Sequence[str], candidates: Sequence[int]) -> int | None:
+    """The index of the ``.hdr`` among ``names`` whose multi-file acquisition (two or more
+    ``<stem>*.mib``) every data-file candidate belongs to; none when there is no such set."""
+    if len(candidates) < 2:
+        return None
+    for i, name in enumerate(names):
+        if _is_header_name(name) and all(_set_member(name, names[j]) for j in candidates):
+            return i
+    return None
+
+
 def _read_companion(data_name: str, name: str) -> bool:
     """Whether the reader of ``data_name`` reads the companion ``name`` (by the names): a data
-    file of a DECTRIS master's series, or a ``.raw`` beside an EMPAD ``.xml``."""
-    if series_data_name(data_name, name):
+    file of a DECTRIS master's series, a ``.raw`` beside an EMPAD ``.xml``, or a ``.mib`` of
+    a multi-file Merlin acquisition opened through its ``.hdr``."""
+    if series_data_name(data_name, name) or _set_member(data_name, name):
         return True
     return _suffix(data_name).lower() == _EMPAD_XML and _suffix(name).lower() == _EMPAD_RAW
 
@@ -169,7 +204,7 @@ def assign_roles(
             )
     data = _pick_data(names, given)
     data_name = names[data]
-    if _is_header_name(data_name):
+    if _is_header_name(data_name) and not _opens_a_set(data_name, names):
         mib = _stem_with(data_name, ".mib")
         raise FileSetError(
             f"{data_name!r} is a Merlin acquisition header, not a data file: its frames are in "
@@ -257,6 +292,9 @@ def _pick_data(names: Sequence[str], given: Sequence[FileRole | None]) -> int:
         return 0  # a lone file is the data file, whatever its name (data.format may say)
     candidates = [i for i in open_ if _is_data_name(names[i])]
     masters = [i for i in candidates if is_master_name(names[i])]
+    merlin_set = _merlin_set_header(names, candidates)
+    if merlin_set is not None and given[merlin_set] is None:
+        return merlin_set  # a multi-file Merlin acquisition: the .hdr is opened, the .mib read
     if len(candidates) > _MAX_DATA_FILES and len(masters) == 1:
         return masters[0]  # a DECTRIS series: the master is opened, its data files are companions
     if len(candidates) > _MAX_DATA_FILES:
@@ -282,8 +320,8 @@ def _pick_data(names: Sequence[str], given: Sequence[FileRole | None]) -> int:
             index=index,
         )
     raise FileSetError(
-        "no file is the data file: none is HDF5/EMD (.h5, .emd, ...), .npy, zarr or Merlin "
-        ".mib by its name; give the file that holds the patterns role 'data'",
+        "no file is the data file: none is HDF5/EMD (.h5, .emd, ...), .npy, zarr, Merlin "
+        ".mib, TIFF or DM3/DM4 by its name; give the file that holds the patterns role 'data'",
         index=index,
     )
 
@@ -331,7 +369,7 @@ def check_fileset(files: Sequence[Mapping[str, Any]], data: DataConfig) -> None:
     :class:`DatasetError`."""
     if not any(entry.get("role") for entry in files):
         return
-    from icgd_core.io.mib import paired_files
+    from icgd_core.io.mib import merlin_files
     from icgd_core.io.probe_file import detect_format
 
     entry = data_file(files)
@@ -361,7 +399,13 @@ def check_fileset(files: Sequence[Mapping[str, Any]], data: DataConfig) -> None:
             fmt = DataFormat.AUTO  # the probe names what is wrong with the data file itself
     paired = None
     if fmt is DataFormat.MIB:
-        _, paired = paired_files(path)
+        mibs, paired = merlin_files(path)
+        if paired is not None and _same(paired, path):  # the .hdr of a multi-file acquisition
+            paired = None
+            for mib in mibs:
+                _declared_companion(
+                    files, entry, mib, "the Merlin acquisition header names the frames file"
+                )
     if fmt is DataFormat.HDF5:
         _check_master_links(files, entry, data)
     if fmt == "empad":

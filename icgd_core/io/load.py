@@ -9,16 +9,14 @@ therefore read once.
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from icgd_core._arrays import readonly
-from icgd_core.config import DataConfig, DataFormat, ExperimentConfig
+from icgd_core.config import DataConfig, ExperimentConfig
 from icgd_core.conventions import REAL
 from icgd_core.io._source import FrameSource, physical_memory_bytes
 from icgd_core.io.errors import DatasetError
-from icgd_core.io.layout import resolve_axis_order
 from icgd_core.io.positions import raster_positions
 from icgd_core.io.probe_file import (
     LOAD_BLOCK_BYTES,
@@ -34,10 +32,7 @@ from icgd_core.io.probe_file import (
 )
 from icgd_core.physics import real_space_pixel_A
 
-if TYPE_CHECKING:
-    from icgd_core.simulate import Simulation
-
-__all__ = ["Dataset", "check_values", "dataset_from_simulation", "load_dataset"]
+__all__ = ["Dataset", "check_values", "load_dataset", "load_source"]
 
 _CHUNK_BYTES = LOAD_BLOCK_BYTES
 # An all-zero pattern is implausible when patterns hold this many counts on average
@@ -310,13 +305,15 @@ def _positions(
     return nominal, true
 
 
-def _load(
+def load_source(
     src: FrameSource,
     data: DataConfig,
     experiment: ExperimentConfig,
     sha256: str | None,
     on_block: Callable[[float], None] | None = None,
 ) -> Dataset:
+    """The :class:`Dataset` of an open :class:`FrameSource` (what :func:`load_dataset` does
+    once the file is open); for sources that are no file, such as a simulation in memory."""
     plan = plan_scan(src, data, require_scan=True)
     ky, kx = plan.pattern_shape
     if ky != kx:
@@ -363,27 +360,4 @@ def load_dataset(
     read so far, in (0, 1]; whatever it raises propagates (a worker stops a load this way).
     """
     with open_source(path, data) as src:
-        return _load(src, data, experiment, sha256, on_block)
-
-
-def dataset_from_simulation(sim: "Simulation", data: DataConfig | None = None) -> Dataset:
-    """The :class:`Dataset` that loading ``sim``'s HDF5 file would give, without the file."""
-    data = DataConfig() if data is None else data
-    location = f"simulation ({sim.case.value})"
-    order = resolve_axis_order(
-        tuple(sim.patterns.shape), data.axis_order, None, location=location, path="<simulation>"
-    )
-    src = FrameSource(
-        format=DataFormat.HDF5,
-        path="<simulation>",
-        location=location,
-        array=sim.patterns,
-        dataset_path="/datacube",
-        axis_order=order,
-        detector_transform=data.detector_transform,
-        read_positions={
-            "/positions_nominal": sim.positions_nominal_A,
-            "/positions_true": sim.positions_true_A,
-        }.get,
-    )
-    return _load(src, data, sim.params.experiment(), None)
+        return load_source(src, data, experiment, sha256, on_block)

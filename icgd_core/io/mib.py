@@ -17,30 +17,32 @@ row: the row length), and ``ScanX`` / ``ScanY`` where newer software writes them
 ``Counter Depth (number)`` (1, 6, 12 or 24 bits: U08, U08, U16, U32 frames) and
 ``Assembly Size (NX1, 2X2)`` (``1x1`` one chip, ``2x2`` a quad), which must agree with the
 frame headers. Given either file, the reader pairs it with the other one; ``data.scan_shape``
-still wins over the .hdr.
+still wins over the .hdr. A multi-file acquisition (one ``<stem>.hdr``, several
+``<stem>*.mib``) is opened through its .hdr (:func:`merlin_files`); the frames are read by
+:mod:`icgd_core.io.mib_reader`, raw frames unscrambled by :mod:`icgd_core.io.mib_raw`.
 """
 
-import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from icgd_core.config import AxisOrder, DataConfig, DataFormat
-from icgd_core.io._source import FrameSource
 from icgd_core.io.errors import DatasetError
-from icgd_core.io.layout import resolve_axis_order
+from icgd_core.io.mib_raw import raw_dtype, raw_payload_bytes
 
 __all__ = [
     "HDR_MAGIC",
     "MIB_MAGIC",
     "MerlinHdr",
     "MibHeader",
-    "open_mib",
+    "check_hdr",
+    "hdr_field",
+    "merlin_files",
     "paired_files",
     "parse_hdr",
     "parse_mib_header",
+    "read_hdr",
 ]
 
 HDR_MAGIC = b"HDR"
@@ -50,6 +52,7 @@ _COUNTER_DEPTHS = {1: "U08", 6: "U08", 12: "U16", 24: "U32"}
 MIB_MAGIC = b"MQ1,"
 _DEPTHS = {"U08": ">u1", "U16": ">u2", "U32": ">u4", "U64": ">u8"}
 _MAX_HEADER_BYTES = 1 << 20
+_MAX_SET_FILES = 100_000
 
 
 @dataclass(frozen=True)
@@ -62,16 +65,34 @@ class MibHeader:
     height: int
     depth: str
     layout: str
+    sequence: int = 0
+    """The frame's number in the acquisition (1 for the first)."""
+    raw_bits: int | None = None
+    """Counter depth of raw (``R64``) frames, from the header's last field; none otherwise."""
+
+    @property
+    def is_raw(self) -> bool:
+        """Raw-mode frames (``R64``), unscrambled by :mod:`icgd_core.io.mib_raw`."""
+        return self.depth == "R64"
 
     @property
     def dtype(self) -> np.dtype:
-        """Pixel dtype (big-endian)."""
+        """Pixel dtype as stored (big-endian), or as decoded for raw frames."""
+        if self.is_raw:
+            return raw_dtype(self.raw_bits or 12)
         return np.dtype(_DEPTHS[self.depth])
+
+    @property
+    def payload_bytes(self) -> int:
+        """Bytes of one frame's pixels."""
+        if self.is_raw:
+            return raw_payload_bytes(self.raw_bits or 12, self.height, self.width)
+        return self.width * self.height * self.dtype.itemsize
 
     @property
     def frame_bytes(self) -> int:
         """Header plus pixels of one frame."""
-        return self.header_bytes + self.width * self.height * self.dtype.itemsize
+        return self.header_bytes + self.payload_bytes
 
     def key(self) -> tuple:
         """The fields every frame of a file must share."""
@@ -108,26 +129,26 @@ def parse_mib_header(raw: bytes, *, path: str = "<bytes>", offset: int = 0) -> M
         ) from exc
     depth = fields[6].decode("ascii", "replace").strip()
     layout = fields[7].decode("ascii", "replace").strip()
+    if depth not in _DEPTHS and depth != "R64":
+        raise DatasetError(
+            f"{where}: pixel depth '{depth}' is not supported (need U08, U16, U32, U64 or raw "
+            "R64); record in 8-, 16- or 32-bit counting mode",
+            path=path,
+        )
+    sequence = fields[1].strip()
+    raw_bits = None
     if depth == "R64":
-        raise DatasetError(
-            f"{where}: raw-mode frames (pixel depth R64) hold the chips' counter words in "
-            "readout order and need the detector layout to unscramble; record in a processed "
-            "mode (U08/U16/U32) or convert the file with the Merlin software first",
-            path=path,
-        )
-    if depth not in _DEPTHS:
-        raise DatasetError(
-            f"{where}: pixel depth '{depth}' is not supported (need U08, U16, U32 or U64); "
-            "record in 8-, 16- or 32-bit counting mode",
-            path=path,
-        )
+        tail = [f.strip(b"\0 ") for f in fields[8:]]
+        tail = [f for f in tail if f]
+        raw_bits = int(tail[-1]) if tail and tail[-1].isdigit() and len(tail[-1]) < 4 else None
     if not 0 < header_bytes <= _MAX_HEADER_BYTES or width < 1 or height < 1:
         raise DatasetError(
             f"{where} declares a {header_bytes}-byte header and {width}×{height} pixels, which "
             "cannot be right; the file is corrupt",
             path=path,
         )
-    return MibHeader(header_bytes, chips, width, height, depth, layout)
+    number = int(sequence) if sequence.isdigit() and len(sequence) < 12 else 0
+    return MibHeader(header_bytes, chips, width, height, depth, layout, number, raw_bits)
 
 
 @dataclass(frozen=True)
@@ -153,7 +174,7 @@ class MerlinHdr:
         return None if self.counter_depth is None else _COUNTER_DEPTHS.get(self.counter_depth)
 
 
-def _field(fields: dict[str, str], *names: str) -> str | None:
+def hdr_field(fields: dict[str, str], *names: str) -> str | None:
     """The value of the first key that starts with one of ``names`` (case-insensitive)."""
     for name in names:
         for key, value in fields.items():
@@ -181,7 +202,7 @@ def parse_hdr(raw: bytes, *, path: str = "<bytes>") -> MerlinHdr:
             fields[key.strip().rstrip(":").strip()] = value.strip()
 
     def number(*names: str) -> int | None:
-        text = _field(fields, *names)
+        text = hdr_field(fields, *names)
         if text is None:
             return None
         m = re.match(r"\s*(-?\d+)", text)
@@ -196,7 +217,7 @@ def parse_hdr(raw: bytes, *, path: str = "<bytes>") -> MerlinHdr:
     total = number("Frames in Acquisition")
     per_trigger = number("Frames per Trigger")
     scan_x, scan_y = number("ScanX"), number("ScanY")
-    assembly = _field(fields, "Assembly Size")
+    assembly = hdr_field(fields, "Assembly Size")
     scan: tuple[int, int] | None = None
     if scan_x and scan_y and scan_x > 0 and scan_y > 0:
         scan = (scan_y, scan_x)
@@ -241,6 +262,44 @@ def paired_files(path: str | Path) -> tuple[Path, Path | None]:
     return p, _beside(p, ".hdr")
 
 
+def _set_members(hdr: Path) -> list[Path]:
+    """The ``<stem>*.mib`` beside the .hdr ``hdr`` (regular files, no symlinks), by name."""
+    stem = hdr.stem
+    folder = hdr.resolve().parent
+    found = []
+    for n, entry in enumerate(sorted(hdr.parent.iterdir())):
+        if n > _MAX_SET_FILES:
+            raise DatasetError(
+                f"'{hdr}': its folder holds more than {_MAX_SET_FILES} files; put the "
+                "acquisition in a folder of its own",
+                path=str(hdr),
+            )
+        name = entry.name
+        if not name.startswith(stem) or entry.suffix.lower() != ".mib":
+            continue
+        if entry.is_symlink() or not entry.is_file() or entry.resolve().parent != folder:
+            continue
+        found.append(entry)
+    return found
+
+
+def merlin_files(path: str | Path) -> tuple[list[Path], Path | None]:
+    """``(mibs, hdr)`` the reader reads for ``path``: a .mib and the .hdr beside it (none when
+    missing); for a .hdr, the .mib of the same stem, or, for a multi-file acquisition, every
+    ``<stem>*.mib`` beside it (the reader orders them by their frame numbers). A .hdr without
+    any .mib is refused, naming the .mib it expects."""
+    p = Path(path)
+    if p.suffix.lower() != ".hdr":
+        return [p], _beside(p, ".hdr")
+    single = _beside(p, ".mib")
+    members = _set_members(p)
+    if single is not None and members == [single]:
+        return [single], p
+    if not members:
+        paired_files(p)  # raises, naming the .mib
+    return members, p
+
+
 def read_hdr(path: Path) -> MerlinHdr:
     """Parse the .hdr at ``path`` (at most 1 MiB)."""
     size = path.stat().st_size
@@ -254,10 +313,17 @@ def read_hdr(path: Path) -> MerlinHdr:
         return parse_hdr(fh.read(), path=str(path))
 
 
-def _check_hdr(hdr: MerlinHdr, first: MibHeader, n_frames: int, path: str) -> None:
-    """Refuse a .hdr that describes other frames than the .mib holds."""
+def check_hdr(hdr: MerlinHdr, first: MibHeader, n_frames: int, path: str) -> None:
+    """Refuse a .hdr that describes other frames than the .mib files hold (``n_frames``)."""
     where = f"'{hdr.path}' (beside '{path}')"
-    if hdr.depth is not None and hdr.depth != first.depth:
+    if first.is_raw and hdr.counter_depth is not None and hdr.counter_depth != first.raw_bits:
+        raise DatasetError(
+            f"{where}: Counter Depth {hdr.counter_depth} but the raw frames declare "
+            f"{first.raw_bits}-bit counters: the two files come from different acquisitions; "
+            "pair the .mib with its own .hdr",
+            path=path,
+        )
+    if hdr.depth is not None and not first.is_raw and hdr.depth != first.depth:
         raise DatasetError(
             f"{where}: Counter Depth {hdr.counter_depth} means {hdr.depth} frames but the .mib "
             f"holds {first.depth} frames: the two files come from different acquisitions; "
@@ -283,124 +349,3 @@ def _check_hdr(hdr: MerlinHdr, first: MibHeader, n_frames: int, path: str) -> No
             f"holds {n_frames}: the .mib is truncated; re-copy it",
             path=path,
         )
-
-
-def _head(path: str, offset: int, n: int) -> bytes:
-    with open(path, "rb") as fh:
-        fh.seek(offset)
-        return fh.read(n)
-
-
-def open_mib(path: str, data: DataConfig) -> FrameSource:
-    """Memory-map the frames of a .mib after checking its first and last frame headers; with
-    its .hdr (given, or found beside it) for the scan shape."""
-    mib_path, hdr_path = paired_files(path)
-    hdr = None if hdr_path is None else read_hdr(hdr_path)
-    path = str(mib_path)
-    if data.positions_path is not None:
-        raise DatasetError(
-            f"'{path}': a Merlin .mib holds no positions, so data.positions_path "
-            f"('{data.positions_path}') cannot be read from it; set it to null (the raster)",
-            path=path,
-        )
-    size = os.path.getsize(path)
-    first = parse_mib_header(_head(path, 0, 1024), path=path, offset=0)
-    # The full header of the first frame (a quad's is longer than the first 1024 bytes can be).
-    first_raw = _head(path, 0, first.header_bytes)
-    first = parse_mib_header(first_raw, path=path, offset=0)
-    expected_fields = first_raw.split(b",", 7)[2:7]
-    record = first.frame_bytes
-    n_frames, remainder = divmod(size, record)
-    if remainder:
-        raise DatasetError(
-            f"'{path}': truncated or mixed Merlin file: {size} bytes is {n_frames} frames of "
-            f"{record} bytes ({first.header_bytes}-byte header + {first.height}×{first.width} "
-            f"{first.depth}) plus {remainder} bytes of frame {n_frames}, which starts at byte "
-            f"offset {n_frames * record}; re-copy the file (or check that all its frames share "
-            "one format)",
-            path=path,
-        )
-    last_offset = (n_frames - 1) * record
-    last = parse_mib_header(
-        _head(path, last_offset, first.header_bytes), path=path, offset=last_offset
-    )
-    if last.key() != first.key():
-        raise DatasetError(
-            f"'{path}': the last frame's header (byte offset {last_offset}) declares "
-            f"{last.key()} but the first declares {first.key()} (header bytes, chips, width, "
-            "height, depth); the file mixes acquisitions or is corrupt",
-            path=path,
-        )
-    if hdr is not None:
-        _check_hdr(hdr, first, n_frames, path)
-    location = f"Merlin file '{path}'"
-    order = resolve_axis_order(
-        (n_frames, first.height, first.width),
-        data.axis_order,
-        None,
-        location=location,
-        path=path,
-        fixed=AxisOrder.FRAMES_FIRST,
-    )
-    rec_dtype = np.dtype(
-        [("header", f"S{first.header_bytes}"), ("data", first.dtype, (first.height, first.width))]
-    )
-    records = np.memmap(path, dtype=rec_dtype, mode="r", shape=(n_frames,))
-
-    def read_frames(start: int, stop: int) -> np.ndarray:
-        block = records[start:stop]
-        for i, raw in enumerate(block["header"]):
-            if not raw.startswith(MIB_MAGIC):
-                offset = (start + i) * record
-                raise DatasetError(
-                    f"'{path}': frame {start + i} (byte offset {offset}) does not start with a "
-                    f"Merlin header (found {raw[:16]!r}); the file is corrupt there",
-                    path=path,
-                )
-            if raw.split(b",", 7)[2:7] != expected_fields:
-                offset = (start + i) * record
-                header = parse_mib_header(bytes(raw), path=path, offset=offset)
-                raise DatasetError(
-                    f"'{path}': frame {start + i} (byte offset {offset}) declares "
-                    f"{header.key()} but frame 0 declares {first.key()} (header bytes, chips, "
-                    "width, height, depth); the file mixes acquisitions or is corrupt",
-                    path=path,
-                )
-        return block["data"]
-
-    def describe() -> dict:
-        fields = first_raw.split(b",")
-        header = {
-            "chips": first.chips,
-            "width": first.width,
-            "height": first.height,
-            "depth": first.depth,
-            "layout": first.layout,
-        }
-        for i, key in ((9, "timestamp"), (10, "shutter_time_s")):
-            if len(fields) > i:
-                header[key] = fields[i].decode("ascii", "replace").strip()
-        found: dict = {"detector": f"Merlin ({first.layout} {first.depth})"}
-        if hdr is not None:
-            header["hdr"] = {"path": hdr.path, **hdr.fields}
-            if hdr.counter_depth is not None:
-                found["counter_depth_bits"] = hdr.counter_depth
-            readout = _field(hdr.fields, "Readout System")
-            if readout:
-                found["detector"] = f"{readout} ({first.layout} {first.depth})"
-        return {"metadata": found, "header": header, "layout": None}
-
-    return FrameSource(
-        format=DataFormat.MIB,
-        path=path,
-        location=location,
-        array=records,
-        shape=(n_frames, first.height, first.width),
-        dtype=first.dtype,
-        read_frames=read_frames,
-        size_bytes=size,
-        axis_order=order,
-        detector_transform=data.detector_transform,
-        declared_scan_shape=None if hdr is None else hdr.scan_shape,
-        describe=describe,
-    )

@@ -8,13 +8,17 @@ import numpy as np
 
 from icgd_core.config import DataConfig, DataFormat
 from icgd_core.conventions import REAL
+from icgd_core.io._reader_format import ReaderFormat
 from icgd_core.io._source import FrameSource, check_positions, scan_shape_suggestions
-from icgd_core.io.empad import ReaderFormat, looks_like_empad_xml, open_empad
+from icgd_core.io.dm import looks_like_dm, open_dm
+from icgd_core.io.empad import looks_like_empad_xml, open_empad
 from icgd_core.io.errors import DatasetError
 from icgd_core.io.fileset import DATA_SUFFIXES
 from icgd_core.io.hdf5 import HDF5_SIGNATURE, open_hdf5
-from icgd_core.io.mib import HDR_MAGIC, MIB_MAGIC, open_mib
+from icgd_core.io.mib import HDR_MAGIC, MIB_MAGIC
+from icgd_core.io.mib_reader import open_mib
 from icgd_core.io.npy import NPY_MAGIC, open_npy
+from icgd_core.io.tiff import looks_like_tiff, open_tiff
 from icgd_core.io.zarr_store import open_zarr
 
 __all__ = [
@@ -50,8 +54,9 @@ def _missing(path: Path) -> DatasetError:
 
 
 def detect_format(path: str | Path) -> DataFormat | ReaderFormat:
-    """The format of ``path`` from its signature (HDF5, .npy, Merlin, an EMPAD ``.xml``) or
-    zarr metadata. EMPAD has no ``data.format`` of its own: it is read with ``auto`` only."""
+    """The format of ``path`` from its signature (HDF5, .npy, Merlin, TIFF, DM3/DM4 with a
+    ``.dm3``/``.dm4`` name, an EMPAD ``.xml``) or zarr metadata. EMPAD, TIFF and DM have no
+    ``data.format`` of their own: they are read with ``auto`` only."""
     p = Path(path)
     if not p.exists():
         raise _missing(p)
@@ -67,7 +72,12 @@ def detect_format(path: str | Path) -> DataFormat | ReaderFormat:
     if size == 0:
         raise DatasetError(f"'{p}' is empty (0 bytes); re-copy or re-upload it", path=str(p))
     with open(p, "rb") as fh:
-        head = fh.read(8)
+        head = fh.read(16)
+        if looks_like_tiff(head):
+            return ReaderFormat.TIFF
+        if p.suffix.lower() in (".dm3", ".dm4") and looks_like_dm(head):
+            return ReaderFormat.DM
+        head = head[:8]
         if head.startswith(HDF5_SIGNATURE):
             return DataFormat.HDF5
         if head.startswith(NPY_MAGIC):
@@ -96,7 +106,7 @@ def detect_format(path: str | Path) -> DataFormat | ReaderFormat:
     hint = (
         f"its name says {claimed.value} but the signature is missing (corrupt or wrong name)"
         if claimed is not None
-        else "it is not HDF5/EMD, .npy, zarr, Merlin .mib or an EMPAD .xml"
+        else "it is not HDF5/EMD, .npy, zarr, Merlin .mib, TIFF, DM3/DM4 or an EMPAD .xml"
     )
     raise DatasetError(
         f"'{p}': cannot tell the format from its first bytes {head!r}: {hint}; set data.format "
@@ -128,6 +138,10 @@ def open_source(path: str | Path, data: DataConfig) -> FrameSource:
             return open_mib(str(p), data)
         elif fmt is ReaderFormat.EMPAD:
             return open_empad(str(p), data)
+        elif fmt is ReaderFormat.TIFF:
+            return open_tiff(str(p), data)
+        elif fmt is ReaderFormat.DM:
+            return open_dm(str(p), data)
         else:
             raise DatasetError(f"data.format '{fmt}' has no reader", path=str(p))
     except OSError as exc:  # permissions, I/O errors: the readers name their own format errors
@@ -310,7 +324,7 @@ class DatasetInfo:
     """What a cheap look at a dataset file tells."""
 
     format: str
-    """``hdf5``, ``npy``, ``zarr``, ``mib`` or ``empad``."""
+    """``hdf5``, ``npy``, ``zarr``, ``mib``, ``empad``, ``tiff`` or ``dm``."""
     path: str
     dataset_path: str | None
     """The dataset inside an HDF5 file or zarr group (none for .npy, .mib, a zarr array)."""

@@ -24,8 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from icgd_core.config import NoiseModel, ReconstructionConfig, example_config
-from icgd_core.io import dataset_from_simulation, load_dataset
+from icgd_core.io import load_dataset
 from icgd_core.simulate import CrystalParams, ErrorCase, SimulationParams, simulate
+from icgd_core.simulate.writer import dataset_from_simulation
 from icgd_core.workflow import reconstruct
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"

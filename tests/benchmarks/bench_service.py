@@ -137,8 +137,8 @@ def bench_upload(url: str, pid: int, size: int, chunk: int, with_checksum: bool)
 
 
 def _dataset_and_config(url: str, tmp: Path) -> tuple[str, dict]:
-    from icgd_core.io import write_simulation_h5
     from icgd_core.simulate import ErrorCase, SimulationParams, simulate
+    from icgd_core.simulate.writer import write_simulation_h5
 
     params = SimulationParams(
         scan_shape=(16, 16), detector_px=32, detector_pixel_mrad=3.795, scan_step_A=0.3

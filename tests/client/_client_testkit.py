@@ -37,8 +37,8 @@ def client_options(resume_file: Path, **upload: Any) -> ClientOptions:
 
 def simulated_h5(path: Path, scan_shape: tuple[int, int], seed: int, case: str = "none") -> Any:
     """Write a simulated MoS2-like dataset (icgd_core.simulate) to ``path``; the Simulation."""
-    from icgd_core.io import write_simulation_h5
     from icgd_core.simulate import ErrorCase, SimulationParams, simulate
+    from icgd_core.simulate.writer import write_simulation_h5
 
     params = SimulationParams(scan_shape=scan_shape, **SMALL)
     sim = simulate(ErrorCase(case), params, np.random.default_rng(seed))

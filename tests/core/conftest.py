@@ -21,8 +21,9 @@ import numpy as np
 import pytest
 
 from icgd_core.config import DataConfig
-from icgd_core.io import load_dataset, write_simulation_h5
+from icgd_core.io import load_dataset
 from icgd_core.simulate import CrystalParams, ErrorCase, SimulationParams, simulate
+from icgd_core.simulate.writer import write_simulation_h5
 
 # shared/ lies beside the checkout (for developers and CI alike)
 SHARED_DATA = Path(__file__).resolve().parents[3] / "shared" / "data"

@@ -29,8 +29,8 @@ from icgd_core.calibration import (
 from icgd_core.calibration.jacobian import robust_null_vector, robust_null_vectors
 from icgd_core.calibration.sign import resolve_sign
 from icgd_core.config import CalibrationConfig, ReconstructionConfig
-from icgd_core.io import dataset_from_simulation
 from icgd_core.simulate import ErrorCase, ScanErrorParams, SimulationParams, simulate
+from icgd_core.simulate.writer import dataset_from_simulation
 from icgd_core.workflow import reconstruct
 
 SCAN = (20, 20)

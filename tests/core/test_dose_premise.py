@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from icgd_core.config import ConfigError, ReconstructionConfig
-from icgd_core.io import dataset_from_simulation
 from icgd_core.simulate import ErrorCase, SimulationParams, simulate
+from icgd_core.simulate.writer import dataset_from_simulation
 from icgd_core.workflow import reconstruct
 
 SCHEDULE = {"A": 1, "B": 2, "C": 3, "final": 1}

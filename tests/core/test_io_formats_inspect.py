@@ -10,7 +10,8 @@ from test_io_formats_merlin import write_hdr, write_mib
 import icgd_core.io._source as source_module
 from icgd.cli import main
 from icgd_core.config import DataConfig, ReconstructionConfig
-from icgd_core.io import read_metadata, write_simulation_h5
+from icgd_core.io import read_metadata
+from icgd_core.simulate.writer import write_simulation_h5
 
 
 @pytest.fixture(scope="module")
@@ -149,3 +150,64 @@ def test_read_metadata_attributes_stay_small(tmp_path, no_frame_reads):
     found = read_metadata(path, DataConfig())["metadata"]
     assert "energy_eV" not in found
     assert found["semiangle_mrad"] == 25.0
+
+
+def test_inspect_tiff_and_dm(tmp_path, capsys):
+    import tifffile
+    from test_io_formats_dm import _cube, _gatan
+
+    tifffile.imwrite(tmp_path / "scan.tif", _cube(), imagej=True)
+    (tmp_path / "scan.dm4").write_bytes(_gatan(_cube()))
+    text = _inspect_text(capsys, tmp_path / "scan.tif")
+    assert "format              tiff" in text
+    assert "3×4 (TIFF imagej metadata)" in text
+    report = _inspect_json(capsys, tmp_path / "scan.dm4")
+    assert report["format"] == "dm"
+    assert report["metadata"]["energy_eV"] == 300e3
+    assert report["metadata"]["detector_pixel_mrad"] == 0.8
+
+
+def _config_example(capsys, *args):
+    assert main(["config", "example", "--from", *map(str, args)]) == 0
+    captured = capsys.readouterr()
+    return json.loads(captured.out), captured.err
+
+
+def test_config_example_from_a_file_prefills_and_marks_what_is_missing(tmp_path, capsys):
+    from test_io_formats_dm import _cube, _gatan
+
+    (tmp_path / "scan.dm4").write_bytes(_gatan(_cube()))
+    config, err = _config_example(capsys, tmp_path / "scan.dm4")
+    assert config["experiment"]["energy_eV"] == 300e3
+    assert config["experiment"]["detector_pixel_mrad"] == 0.8
+    assert config["experiment"]["scan_step_A"] == 0.5
+    assert config["_missing"] == ["experiment.semiangle_mrad"]
+    assert "experiment.semiangle_mrad" in err
+    assert "camera_length_mm=91" in err
+    with pytest.raises(ValueError, match="_missing"):
+        ReconstructionConfig.model_validate(config)  # refused until edited
+    del config["_missing"]
+    config["experiment"]["semiangle_mrad"] = 21.0
+    assert ReconstructionConfig.model_validate(config).experiment.energy_eV == 300e3
+
+
+def test_config_example_from_a_complete_file_is_a_valid_config(sim_file, sim_compress_16, capsys):
+    config, _ = _config_example(capsys, sim_file)
+    assert "_missing" not in config
+    parsed = ReconstructionConfig.model_validate(config)
+    assert parsed.experiment.energy_eV == sim_compress_16.params.energy_eV
+    assert parsed.data.dataset_path == "/datacube"
+
+
+def test_config_example_from_a_frame_stack_names_the_scan_shape(tmp_path, capsys):
+    np.save(tmp_path / "stack.npy", np.ones((12, 16, 16), dtype=np.float32))
+    config, err = _config_example(capsys, tmp_path / "stack.npy")
+    assert "data.scan_shape" in config["_missing"]
+    assert "experiment.energy_eV" in config["_missing"]
+    assert "data.scan_shape" in err
+
+
+def test_config_example_from_an_unreadable_file_exits_2(tmp_path, capsys):
+    (tmp_path / "junk.bin").write_bytes(b"junk" * 10)
+    assert main(["config", "example", "--from", str(tmp_path / "junk.bin")]) == 2
+    assert "cannot tell the format" in capsys.readouterr().err

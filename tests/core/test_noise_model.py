@@ -14,8 +14,8 @@ import pytest
 from icgd_core.config import EngineConfig, NoiseModel, ReconstructionConfig
 from icgd_core.engine import EpiePlan
 from icgd_core.engine.noise import modulus_factor
-from icgd_core.io import dataset_from_simulation
 from icgd_core.simulate import ErrorCase
+from icgd_core.simulate.writer import dataset_from_simulation
 from icgd_core.workflow import reconstruct
 
 DRAWS = 200_000

@@ -16,8 +16,8 @@ import pytest
 
 from icgd_core.config import ReconstructionConfig
 from icgd_core.constraints import cramer_rao_A2, jitter_prior
-from icgd_core.io import dataset_from_simulation
 from icgd_core.simulate import ErrorCase
+from icgd_core.simulate.writer import dataset_from_simulation
 from icgd_core.workflow import reconstruct
 
 SCHEDULE = {"A": 20, "B": 100, "C": 130, "final": 10}

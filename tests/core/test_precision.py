@@ -32,9 +32,10 @@ from icgd_core.analysis import (
     weak_phase_rad,
 )
 from icgd_core.config import ReconstructionConfig
-from icgd_core.io import dataset_from_simulation, rotation_matrix
+from icgd_core.io import rotation_matrix
 from icgd_core.simulate import ErrorCase
 from icgd_core.simulate.lattice import CrystalParams, column_positions, phase_rad
+from icgd_core.simulate.writer import dataset_from_simulation
 from icgd_core.workflow import reconstruct
 
 CRYSTAL = CrystalParams()

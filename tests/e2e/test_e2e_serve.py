@@ -42,8 +42,8 @@ def served(tmp_path_factory) -> Iterator[ServeProcess]:
 @pytest.fixture(scope="module")
 def simulation(tmp_path_factory):
     """A 16 × 16 MoS2-like scan with a mixture of every class of scan error."""
-    from icgd_core.io import write_simulation_h5
     from icgd_core.simulate import ErrorCase, SimulationParams, simulate
+    from icgd_core.simulate.writer import write_simulation_h5
 
     params = SimulationParams(
         scan_shape=(16, 16), detector_px=32, detector_pixel_mrad=3.795, scan_step_A=0.3

@@ -50,7 +50,7 @@ def simulation():
 
 
 def _clean_h5(path: Path, sim) -> Path:
-    from icgd_core.io import write_simulation_h5
+    from icgd_core.simulate.writer import write_simulation_h5
 
     return write_simulation_h5(sim, path)
 

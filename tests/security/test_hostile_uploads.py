@@ -35,7 +35,8 @@ from _corpus import SECRET_TEXT, HostileFile, assert_nothing_of, plant_secret, u
 from _service_testkit import checksum, patch, upload
 
 from icgd_core.config import DataConfig
-from icgd_core.io import DatasetError, check_values, probe_file, write_simulation_h5
+from icgd_core.io import DatasetError, check_values, probe_file
+from icgd_core.simulate.writer import write_simulation_h5
 
 SCAN = (8, 8)
 SHORT = {"A": 2, "B": 4, "C": 6, "final": 2}

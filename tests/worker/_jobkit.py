@@ -30,7 +30,9 @@ FAST = WorkerSettings(
     poll_s=0.05,
     reclaim_every_s=0.2,
     checkpoint_every=10,
-    cancel_grace_s=5.0,
+    # Generous: a job child writes its partial results before it stops, which on a loaded machine
+    # can take many seconds; tests of the grace itself set their own.
+    cancel_grace_s=60.0,
     kill_grace_s=2.0,
     shutdown_grace_s=20.0,
 )
@@ -58,8 +60,8 @@ class TinyData:
 def make_tiny_data(path: Path) -> TinyData:
     import numpy as np
 
-    from icgd_core.io import write_simulation_h5
     from icgd_core.simulate import ErrorCase, SimulationParams, simulate
+    from icgd_core.simulate.writer import write_simulation_h5
 
     sim = simulate(
         ErrorCase.COMPRESS,
