@@ -23,6 +23,11 @@ class Stage(StrEnum):
         """A human-readable name for progress displays."""
         return _TITLES[self]
 
+    def title_in(self, mode: str) -> str:
+        """The title in a run of `mode` (``icgd``, ``gd``, ``none``): stages 2 and 3 of the
+        comparison modes say what runs there instead."""
+        return _COMPARISON_TITLES.get((str(mode), self), self.title)
+
 
 _TITLES = {
     Stage.CALIBRATION: "geometric calibration",
@@ -30,6 +35,12 @@ _TITLES = {
     Stage.STAGE2: "stage 2: constrained GD",
     Stage.STAGE3: "stage 3: plain GD for HPF",
     Stage.STAGE4: "stage 4: refinement",
+}
+_COMPARISON_TITLES = {
+    ("gd", Stage.STAGE2): "stage 2: plain GD",
+    ("gd", Stage.STAGE3): "stage 3: plain GD",
+    ("none", Stage.STAGE2): "stage 2: ePIE, positions fixed",
+    ("none", Stage.STAGE3): "stage 3: ePIE, positions fixed",
 }
 
 
@@ -50,6 +61,9 @@ class ProgressReport:
     iterations_total: int
     error: float
     position_update_rms_A: float
+    message: str | None = None
+    """A decision the run took that the user should see (e.g. ``engine.upsample = auto``'s
+    factor and its evidence), on the report after which it holds; none on most reports."""
 
 
 @dataclass(frozen=True)
@@ -74,6 +88,9 @@ class ReconstructionResult:
     stage: str
     iteration: int
     timings_s: dict[str, float] = field(default_factory=dict)
+    upsample: dict[str, Any] | None = None
+    """The ``engine.upsample`` factor run and its evidence
+    (:meth:`icgd_core.engine.UpsampleDecision.as_dict`)."""
 
 
 class ReconstructionStopped(Exception):

@@ -25,7 +25,15 @@ from service.probe_runner import probe_limits, run_probe
 from service.problems import PROBLEM_RESPONSES, FieldError, Problem, validation_problem
 from service.settings import Settings
 from service.state import ServiceState, StateDep
-from worker.store import Dataset, DatasetStatus, ErrorKind, Job, JobStatus
+from worker.store import (
+    Dataset,
+    DatasetStatus,
+    ErrorKind,
+    Job,
+    JobStatus,
+    StageProgress,
+    StageStatus,
+)
 
 __all__ = [
     "JobCreate",
@@ -33,6 +41,7 @@ __all__ = [
     "JobErrorDocument",
     "JobList",
     "StageDocument",
+    "StageMetricsDocument",
     "job_document",
     "router",
 ]
@@ -69,21 +78,42 @@ class JobCreate(BaseModel):
         return labels
 
 
-class StageDocument(BaseModel):
-    """Progress of one stage of the workflow."""
+class StageMetricsDocument(BaseModel):
+    """The metrics of a stage's last iteration (null until it reported, or not finite)."""
 
-    model_config = ConfigDict(extra="allow")
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
+
+    error: float | None
+    """The error metric Σ(|Ψ|−√I)²/ΣI."""
+    position_update_rms_A: float | None
+    """RMS length of the position update applied in that iteration, Å."""
+
+
+class StageDocument(BaseModel):
+    """Progress of one stage of the workflow (a `worker.store.StageProgress`)."""
+
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
 
     name: str
     """``calibration``, ``stage1`` … ``stage4``."""
-    title: str | None = None
-    status: str = "pending"
+    title: str | None
+    """What the stage does, for people (the workflow's title in this job's mode)."""
+    status: StageStatus
     """``pending``, ``running`` or ``done``."""
-    iteration: int = 0
-    iterations_total: int = 0
-    metrics: dict[str, Any] = Field(default_factory=dict)
-    started: str | None = None
-    finished: str | None = None
+    iteration: int = Field(ge=0)
+    """Iterations of this stage done."""
+    iterations_total: int = Field(ge=0)
+    """Iterations this stage runs."""
+    metrics: StageMetricsDocument
+    started: str | None
+    """When the stage started (ISO 8601, UTC), if it did."""
+    finished: str | None
+    """When it finished (ISO 8601, UTC), if it did."""
+
+    @classmethod
+    def of(cls, stage: StageProgress) -> "StageDocument":
+        """The API view of one stage of a job's progress record."""
+        return cls.model_validate(stage.to_json())
 
 
 class JobErrorDocument(BaseModel):
@@ -132,7 +162,7 @@ class JobList(BaseModel):
 
 def job_document(request: Request, job: Job) -> JobDocument:
     """The API view of a job."""
-    progress = job.progress or {}
+    progress = job.progress_record
 
     def url(name: str) -> str:
         return str(request.url_for(name, job_id=job.id))
@@ -150,11 +180,11 @@ def job_document(request: Request, job: Job) -> JobDocument:
     return JobDocument(
         id=job.id,
         status=job.status,
-        progress=float(progress.get("progress") or 0.0),
-        stage=progress.get("stage"),
-        stages=[StageDocument.model_validate(s) for s in progress.get("stages") or []],
-        message=progress.get("message"),
-        eta_s=progress.get("eta_s"),
+        progress=progress.progress,
+        stage=progress.stage,
+        stages=[StageDocument.of(s) for s in progress.stages],
+        message=progress.message,
+        eta_s=progress.eta_s,
         error=None
         if job.error is None
         else JobErrorDocument(kind=job.error.kind, detail=job.error.detail),
@@ -188,12 +218,9 @@ def _json_response(doc: BaseModel, status: int = 200, headers: dict[str, str] | 
 
 
 def _config_problem(exc: ConfigError) -> Problem:
-    message = str(exc)
-    head, sep, _ = message.partition(":")
-    loc: list[str | int] = ["body", "config"]
-    if sep and head and " " not in head:
-        loc.extend(head.split("."))
-    return validation_problem([FieldError(loc=loc, msg=message, type="config_error")])
+    """A 422 at the field the error names (``ConfigError.field``), else at the config."""
+    loc: list[str | int] = ["body", "config", *(exc.field.split(".") if exc.field else ())]
+    return validation_problem([FieldError(loc=loc, msg=str(exc), type="config_error")])
 
 
 _REPROBE_CPU_S = 30.0
@@ -380,10 +407,15 @@ async def delete_job(job_id: str, state: StateDep, user: CurrentUser) -> Respons
     folder = state.layout.job_dir(job.id)
     await off_loop(shutil.rmtree, folder, ignore_errors=True)
     if job.result_path:
-        result = Path(job.result_path).resolve()
-        if state.layout.jobs.resolve() in result.parents:
-            await off_loop(shutil.rmtree, result, ignore_errors=True)
+        await off_loop(_remove_result, Path(job.result_path), state.layout.jobs)
     return Response(status_code=204)
+
+
+def _remove_result(result: Path, jobs: Path) -> None:
+    """Remove a result store kept outside the job's folder, if it lies under `jobs`."""
+    result = result.resolve()
+    if jobs.resolve() in result.parents:
+        shutil.rmtree(result, ignore_errors=True)
 
 
 def _sse(event: str, data: Any, event_id: int | None = None) -> bytes:

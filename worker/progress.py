@@ -1,13 +1,14 @@
-"""The job's progress document (DESIGN §6 status: progress, stage, stages[...], message, eta_s).
+"""The job's progress record (`worker.store.ProgressRecord`): stages, fraction, message, ETA.
 
 The job child updates a `ProgressTracker` once per iteration from the workflow's callback; the
-heartbeat thread stores `document()` with the lease renewal, a new one at most once per
+heartbeat thread stores its `record()` with the lease renewal, a new one at most once per
 heartbeat interval (`ProgressThrottle` decides which).  Pure bookkeeping: no I/O, injectable
 clocks, thread-safe.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -17,15 +18,15 @@ from datetime import UTC, datetime
 from typing import Any
 
 from worker._protocol import SYSTEM_CLOCK, Clock
+from worker.store import ProgressRecord, StageMetrics, StageProgress, StageStatus
 
 __all__ = ["ProgressThrottle", "ProgressTracker", "StageSpec"]
-
-_PENDING, _RUNNING, _DONE = "pending", "running", "done"
 
 
 @dataclass(frozen=True)
 class StageSpec:
-    """One stage of the run: its name (`Stage.value`), a title and its iteration count."""
+    """One stage of the run: its name (`Stage.value`), its title (the workflow's, shown to
+    people as the record's `title`) and its iteration count."""
 
     name: str
     title: str
@@ -44,12 +45,22 @@ def _iso(t: float) -> str:
     return datetime.fromtimestamp(t, UTC).isoformat().replace("+00:00", "Z")
 
 
+def _earlier(previous: ProgressRecord | Mapping[str, Any] | None) -> ProgressRecord:
+    """The record of an earlier attempt; a damaged one costs its history, not the job."""
+    if isinstance(previous, ProgressRecord):
+        return previous
+    try:
+        return ProgressRecord.from_json(previous)
+    except ValueError:
+        return ProgressRecord()
+
+
 class ProgressTracker:
-    """Builds the progress document of one job from the workflow's reports.
+    """Builds the progress record of one job from the workflow's reports.
 
     `iterations_total` counts the iterative stages (calibration has weight 0 in `progress`).
-    `previous` is the job's stored progress from an earlier attempt: the stages it finished
-    keep their times and metrics.
+    `previous` is the job's stored progress from an earlier attempt (a record or its JSON):
+    the stages it finished keep their times and metrics.
     """
 
     def __init__(
@@ -57,45 +68,42 @@ class ProgressTracker:
         stages: Sequence[StageSpec],
         iterations_total: int,
         *,
-        previous: Mapping[str, Any] | None = None,
+        previous: ProgressRecord | Mapping[str, Any] | None = None,
         clock: Callable[[], float] = time.time,
     ) -> None:
         self._lock = threading.Lock()
         self._clock = clock
         self._order = [s.name for s in stages]
         self._total = int(iterations_total)
-        self._stages: dict[str, dict[str, Any]] = {
-            s.name: {
-                "name": s.name,
-                "title": s.title,
-                "status": _PENDING,
-                "iteration": 0,
-                "iterations_total": int(s.iterations_total),
-                "metrics": {},
-                "started": None,
-                "finished": None,
-            }
+        self._stages: dict[str, StageProgress] = {
+            s.name: StageProgress(name=s.name, title=s.title, iterations_total=s.iterations_total)
             for s in stages
         }
-        for old in (previous or {}).get("stages", []) or []:
-            mine = self._stages.get(old.get("name")) if isinstance(old, Mapping) else None
-            if mine is not None and old.get("iterations_total") == mine["iterations_total"]:
-                for key in ("status", "iteration", "metrics", "started", "finished"):
-                    if key in old:
-                        mine[key] = old[key]
+        earlier = _earlier(previous)
+        for old in earlier.stages:
+            mine = self._stages.get(old.name)
+            if mine is not None and old.iterations_total == mine.iterations_total:
+                self._stages[old.name] = dataclasses.replace(
+                    mine,
+                    status=old.status,
+                    iteration=old.iteration,
+                    metrics=old.metrics,
+                    started=old.started,
+                    finished=old.finished,
+                )
         self._stage: str | None = None
         self._iteration: int | None = None
         self._error: float | None = None
         self._rms: float | None = None
         self._message = "starting"
-        self._progress = float((previous or {}).get("progress") or 0.0)
+        self._progress = earlier.progress
         self._eta: float | None = None
         self._rate_origin: tuple[float, int] | None = None  # (time, iteration) of 1st report
         self._version = 0
 
     @property
     def version(self) -> int:
-        """Increments on every change (the heartbeat writes only new documents)."""
+        """Increments on every change (the heartbeat writes only new records)."""
         with self._lock:
             return self._version
 
@@ -121,27 +129,30 @@ class ProgressTracker:
             position = self._order.index(stage)
             for name in self._order[:position]:
                 earlier = self._stages[name]
-                if earlier["status"] != _DONE:
-                    earlier["status"] = _DONE
-                    earlier["finished"] = earlier["finished"] or _iso(now)
+                if earlier.status is not StageStatus.DONE:
+                    self._stages[name] = dataclasses.replace(
+                        earlier, status=StageStatus.DONE, finished=earlier.finished or _iso(now)
+                    )
             for name in self._order[position + 1 :]:
-                later = self._stages[name]
-                later.update(status=_PENDING, iteration=0, finished=None)
+                self._stages[name] = dataclasses.replace(
+                    self._stages[name], status=StageStatus.PENDING, iteration=0, finished=None
+                )
             current = self._stages[stage]
-            current["started"] = current["started"] or _iso(now)
-            current["iteration"] = int(stage_iteration)
-            current["metrics"] = {
-                "error": _finite(error),
-                "position_update_rms_A": _finite(position_update_rms_A),
-            }
-            done = current["iteration"] >= current["iterations_total"]
-            current["status"] = _DONE if done else _RUNNING
-            current["finished"] = _iso(now) if done else None
+            done = int(stage_iteration) >= current.iterations_total
+            current = dataclasses.replace(
+                current,
+                started=current.started or _iso(now),
+                iteration=int(stage_iteration),
+                metrics=StageMetrics(_finite(error), _finite(position_update_rms_A)),
+                status=StageStatus.DONE if done else StageStatus.RUNNING,
+                finished=_iso(now) if done else None,
+            )
+            self._stages[stage] = current
             self._stage = stage
             self._error = _finite(error)
             self._rms = _finite(position_update_rms_A)
-            self._message = f"{current['title']}: iteration {stage_iteration} of" + (
-                f" {current['iterations_total']}"
+            self._message = (
+                f"{current.label}: iteration {stage_iteration} of {current.iterations_total}"
             )
             if stage == "calibration":  # not one of the counted iterations
                 self._version += 1
@@ -163,40 +174,44 @@ class ProgressTracker:
         """Every stage done, progress 1."""
         now = self._clock()
         with self._lock:
-            for entry in self._stages.values():
-                if entry["status"] != _DONE:
-                    entry["status"] = _DONE
-                    entry["started"] = entry["started"] or _iso(now)
-                    entry["finished"] = _iso(now)
+            for name, entry in self._stages.items():
+                if entry.status is not StageStatus.DONE:
+                    self._stages[name] = dataclasses.replace(
+                        entry,
+                        status=StageStatus.DONE,
+                        started=entry.started or _iso(now),
+                        finished=_iso(now),
+                    )
             self._progress, self._eta, self._message = 1.0, 0.0, message
             self._version += 1
 
-    def document(self) -> dict[str, Any]:
-        """The progress document as stored in the job (a fresh, JSON-ready dict)."""
+    def record(self) -> ProgressRecord:
+        """The progress record as it stands (immutable)."""
         with self._lock:
-            return {
-                "progress": self._progress,
-                "stage": self._stage,
-                "stages": [
-                    dict(self._stages[n], metrics=dict(self._stages[n]["metrics"]))
-                    for n in self._order
-                ],
-                "message": self._message,
-                "eta_s": self._eta,
-                "iteration": self._iteration,
-                "iterations_total": self._total,
-                "error": self._error,
-                "position_update_rms_A": self._rms,
-            }
+            return ProgressRecord(
+                progress=self._progress,
+                stage=self._stage,
+                stages=tuple(self._stages[n] for n in self._order),
+                message=self._message,
+                eta_s=self._eta,
+                iteration=self._iteration,
+                iterations_total=self._total,
+                error=self._error,
+                position_update_rms_A=self._rms,
+            )
+
+    def document(self) -> dict[str, Any]:
+        """The record's JSON, as the store keeps it (a fresh dict)."""
+        return self.record().to_json()
 
 
 class ProgressThrottle:
-    """Which progress documents the heartbeat stores: new ones, at most one per `interval_s`.
+    """Which progress records the heartbeat stores: new ones, at most one per `interval_s`.
 
-    On each beat the heartbeat calls `take()`: `(version, document)` when the tracker changed
-    since the last stored document and `interval_s` (of `clock`) has passed since that one was
+    On each beat the heartbeat calls `take()`: `(version, record)` when the tracker changed
+    since the last stored record and `interval_s` (of `clock`) has passed since that one was
     stored, else None.  Once the store accepted it, the heartbeat calls `stored(version)`; a
-    document that could not be written is offered again on the next beat.  `take(force=True)`
+    record that could not be written is offered again on the next beat.  `take(force=True)`
     (the last beat of a job) skips the interval, never the "changed" condition.
     """
 
@@ -213,14 +228,14 @@ class ProgressThrottle:
         self._stored_at: float | None = None
 
     def due_in_s(self) -> float:
-        """Seconds until a changed document may be stored (0: now)."""
+        """Seconds until a changed record may be stored (0: now)."""
         with self._lock:
             if self._stored_at is None:
                 return 0.0
             return max(0.0, self._stored_at + self._interval - self._clock.monotonic())
 
-    def take(self, *, force: bool = False) -> tuple[int, dict[str, Any]] | None:
-        """The document to store with this beat, and its version; None: store none."""
+    def take(self, *, force: bool = False) -> tuple[int, ProgressRecord] | None:
+        """The record to store with this beat, and its version; None: store none."""
         version = self._tracker.version
         with self._lock:
             if version == self._stored_version:
@@ -230,12 +245,12 @@ class ProgressThrottle:
             )
             if recent and not force:
                 return None
-        # The document may be newer than `version` (a report in between): storing it under the
+        # The record may be newer than `version` (a report in between): storing it under the
         # older version only means the next beat stores it again.
-        return version, self._tracker.document()
+        return version, self._tracker.record()
 
     def stored(self, version: int) -> None:
-        """The document of `version` (from `take`) is in the store now."""
+        """The record of `version` (from `take`) is in the store now."""
         with self._lock:
             self._stored_version = version
             self._stored_at = self._clock.monotonic()

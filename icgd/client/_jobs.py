@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from icgd.client._http import Transport
 from icgd.client.errors import IcgdError, JobFailed, NotFound, ServerUnreachable
+from worker.store.progress_record import StageProgress, StageStatus
 
 if TYPE_CHECKING:
     import zarr
@@ -31,13 +32,6 @@ TERMINAL = frozenset({"succeeded", "failed", "cancelled"})
 STAGE_ORDER = ("calibration", "stage1", "stage2", "stage3", "stage4")
 """The workflow's stages in the order they run (DESIGN.md §4.4)."""
 
-_STAGE_TITLES = {
-    "calibration": "calibration",
-    "stage1": "stage 1 ePIE",
-    "stage2": "stage 2 constrained GD",
-    "stage3": "stage 3 plain GD (for HPF)",
-    "stage4": "stage 4 refinement",
-}
 _POLL_MIN_S = 0.2
 _POLL_MAX_S = 2.0
 _SSE_READ_TIMEOUT_S = 30.0
@@ -94,11 +88,13 @@ def _parse_sse(lines: Iterator[str]) -> Iterator[tuple[str, str, str | None]]:
         yield event, "\n".join(data), last_id
 
 
-def stage_title(name: str, mode: str | None = None) -> str:
-    """A short human-readable name of a workflow stage (stage 2 depends on the mode)."""
-    if name in ("stage2", "stage3") and mode in ("gd", "none"):
-        return f"stage {name[-1]} {'GD' if mode == 'gd' else 'ePIE'}"
-    return _STAGE_TITLES.get(name, name)
+def _stage(info: Any) -> StageProgress | None:
+    """One stage of a status document as its record (the server's title included); None
+    for an entry this client cannot read. Fields of a newer server are ignored."""
+    try:
+        return StageProgress.from_json(info, strict=False)
+    except ValueError:
+        return None
 
 
 class _StageBars:
@@ -115,56 +111,53 @@ class _StageBars:
     def show(self, document: dict[str, Any]) -> None:
         if not self.enabled:
             return
-        mode = (document.get("config") or {}).get("mode")
         succeeded = document.get("status") == "succeeded"
         for info in document.get("stages") or ():
-            if not isinstance(info, dict) or not info.get("name"):
+            stage = _stage(info)
+            if stage is None:
                 continue
-            name = str(info["name"])
-            status = info.get("status")
-            if name in self._shown and name != self._stage:
+            if stage.name in self._shown and stage.name != self._stage:
                 continue
-            if status in ("pending", None):
+            if stage.status is StageStatus.PENDING:
                 if succeeded:
                     continue  # a stage this run did not need
                 break
-            done = succeeded or status == "done"
-            if name != self._stage:
+            done = succeeded or stage.status is StageStatus.DONE
+            if stage.name != self._stage:
                 self._close_bar()
-                self._open(name, info, mode)
-            self._advance(info, done=done)
+                self._open(stage)
+            self._advance(stage, done=done)
             if not done:
                 break
             self._close_bar()
         if document.get("status") in TERMINAL:
             self._close_bar()
 
-    def _open(self, name: str, info: dict[str, Any], mode: str | None) -> None:
-        total = max(int(info.get("iterations_total") or 0), 1)
+    def _open(self, stage: StageProgress) -> None:
+        total = max(stage.iterations_total, 1)
         self._bar = tqdm(
             total=total,
-            initial=min(int(info.get("iteration") or 0), total),
-            desc=f"{self.job_id[:8]} {stage_title(name, mode)}",
+            initial=min(stage.iteration, total),
+            desc=f"{self.job_id[:8]} {stage.label}",
             unit="it",
             file=sys.stderr,
             dynamic_ncols=True,
         )
-        self._stage = name
-        self._shown.add(name)
+        self._stage = stage.name
+        self._shown.add(stage.name)
 
-    def _advance(self, info: dict[str, Any], done: bool) -> None:
+    def _advance(self, stage: StageProgress, done: bool) -> None:
         bar = self._bar
         if bar is None:
             return
-        total = max(int(info.get("iterations_total") or 0), 1)
+        total = max(stage.iterations_total, 1)
         if bar.total != total:
             bar.total = total
-        target = total if done else min(int(info.get("iteration") or 0), total)
+        target = total if done else min(stage.iteration, total)
         if target > bar.n:
             bar.update(target - bar.n)
-        metrics = info.get("metrics") or {}
-        if isinstance(metrics, dict) and metrics.get("error") is not None:
-            bar.set_postfix(error=f"{float(metrics['error']):.4g}", refresh=False)
+        if stage.metrics.error is not None:
+            bar.set_postfix(error=f"{stage.metrics.error:.4g}", refresh=False)
         bar.refresh()
 
     def _close_bar(self) -> None:

@@ -1,4 +1,4 @@
-"""The progress document: stages, fraction, ETA, what survives a resume, and how often it is
+"""The progress record: stages, fraction, ETA, what survives a resume, and how often it is
 stored (on a fake clock: no test here depends on how fast the machine is)."""
 
 from __future__ import annotations
@@ -12,9 +12,11 @@ import threading
 import pytest
 
 from icgd_core.config import ReconstructionConfig, example_config
+from icgd_core.workflow_types import Stage
 from worker._protocol import SPEC_ENV, SYSTEM_CLOCK, ChildExit, ChildSpec
 from worker.child import stage_specs
 from worker.progress import ProgressThrottle, ProgressTracker, StageSpec
+from worker.store import ProgressRecord, StageStatus
 
 STAGES = [
     StageSpec("calibration", "calibration", 1),
@@ -75,6 +77,9 @@ def test_reports_move_through_the_stages_with_fraction_and_eta() -> None:
     assert doc["message"] == "stage 2: iteration 1 of 4"
     assert (doc["iteration"], doc["iterations_total"]) == (2, 6)
     json.dumps(doc, allow_nan=False)  # stored as strict JSON
+    assert ProgressRecord.from_json(json.loads(json.dumps(doc))) == tracker.record()
+    assert [s.title for s in tracker.record().stages] == ["calibration", "stage 1", "stage 2"]
+    assert tracker.record().current().status is StageStatus.RUNNING
 
 
 def test_complete_and_version() -> None:
@@ -103,13 +108,15 @@ def test_a_resumed_run_keeps_the_finished_stages() -> None:
     assert doc["progress"] == pytest.approx(2 / 6)
     other = [StageSpec("stage1", "stage 1", 3)]  # another schedule: nothing is carried over
     assert ProgressTracker(other, 3, previous=stored).document()["stages"][0]["started"] is None
+    damaged = ProgressTracker(STAGES, 6, previous={"stages": "?"}).record()  # history lost only
+    assert (damaged.progress, damaged.stages[1].status) == (0.0, StageStatus.PENDING)
 
 
 def test_the_throttle_stores_new_documents_at_most_once_per_interval() -> None:
     clock = _Monotonic()
     tracker = ProgressTracker(STAGES, 96, clock=_Clock(0.0))
     throttle = ProgressThrottle(tracker, 1.0, clock=clock)
-    stored: list[tuple[float, int, dict]] = []  # (clock time, version, document)
+    stored: list[tuple[float, int, ProgressRecord]] = []  # (clock time, version, record)
 
     def beat() -> None:  # what the heartbeat does every 0.25 s (it renews the lease as well)
         taken = throttle.take()
@@ -119,7 +126,7 @@ def test_the_throttle_stores_new_documents_at_most_once_per_interval() -> None:
 
     tracker.set_message("loading dataset")
     beat()  # the first document goes out at once
-    assert [(t, d["message"]) for t, _, d in stored] == [(0.0, "loading dataset")]
+    assert [(t, d.message) for t, _, d in stored] == [(0.0, "loading dataset")]
     for i in range(96):  # an iteration every 1/16 s, a beat every 4 iterations (exact floats)
         clock.sleep(1 / 16)
         tracker.report("stage2", i + 1, i, 1.0 / (i + 1), 0.01)
@@ -127,7 +134,7 @@ def test_the_throttle_stores_new_documents_at_most_once_per_interval() -> None:
             beat()
     times = [t for t, _, _ in stored]
     assert times == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0]  # one per second, not one per beat
-    assert [d["iteration"] for _, _, d in stored[1:]] == [15, 31, 47, 63, 79, 95]
+    assert [d.iteration for _, _, d in stored[1:]] == [15, 31, 47, 63, 79, 95]
     versions = [v for _, v, _ in stored]
     assert versions == sorted(set(versions))
     assert throttle.take() is None  # within the interval
@@ -148,14 +155,14 @@ def test_the_throttle_stores_nothing_unchanged_retries_failures_and_can_be_force
     tracker.set_message("writing results")
     taken = throttle.take()
     assert taken is not None
-    assert taken[1]["message"] == "writing results"
+    assert taken[1].message == "writing results"
     assert throttle.take() == taken  # not marked stored (the write failed): offered again
     throttle.stored(taken[0])
     tracker.complete()
     assert throttle.take() is None  # too soon after the last one...
     forced = throttle.take(force=True)  # ...unless it is the job's last beat
     assert forced is not None
-    assert forced[1]["progress"] == 1.0
+    assert forced[1].progress == 1.0
     throttle.stored(forced[0])
     assert throttle.take(force=True) is None
     with pytest.raises(ValueError, match="interval_s"):
@@ -183,6 +190,10 @@ def test_stage_specs_follow_the_schedule_and_mode() -> None:
         ("stage4", 3),
     ]
     assert total == 12
+    assert [s.title for s in specs] == [s.title for s in Stage]  # the workflow's titles
+    comparison = dict(base, mode="gd")
+    specs, _ = stage_specs(ReconstructionConfig.model_validate(comparison))
+    assert [s.title for s in specs][2:4] == ["stage 2: plain GD", "stage 3: plain GD"]
     no_hpf = dict(base, hpf={"enabled": False}, calibration={"enabled": False})
     specs, total = stage_specs(ReconstructionConfig.model_validate(no_hpf))
     assert [s.name for s in specs] == ["stage1", "stage2", "stage4"]

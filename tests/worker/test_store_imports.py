@@ -26,10 +26,6 @@ def test_store_imports_nothing_but_the_standard_library(tmp_path) -> None:
     foreign = loaded - set(sys.stdlib_module_names) - {"worker"}
     assert foreign == set()
     inside = {name for name in json.loads(out) if name.startswith("worker")}
-    assert inside <= {
-        "worker",
-        "worker.store",
-        "worker.store._contract",
-        "worker.store._sql",
-        "worker.store.sqlite",
-    }
+    assert {n for n in inside if n != "worker" and not n.startswith("worker.store")} == set()
+    assert {"worker.store._jobs", "worker.store.sqlite"} <= inside
+    assert "worker.store.postgres" not in inside  # no PostgreSQL code for a SQLite store

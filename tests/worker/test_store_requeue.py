@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from worker.store import ErrorKind, IllegalTransition, JobStatus, JobStore
+from worker.store import ErrorKind, IllegalTransition, JobStatus, JobStore, ProgressRecord
 
 CONFIG = {"schedule": {"A": 2, "B": 4, "C": 6, "final": 2}, "mode": "gd"}
 FILES = [{"name": "scan.npy", "size": 1024, "sha256": "0" * 64}]
@@ -12,7 +12,7 @@ REASON = "the job process was killed by SIGKILL (9)"
 PROGRESS = {
     "progress": 0.4,
     "stage": "stage2",
-    "stages": [{"name": "stage1", "status": "done", "iteration": 2}],
+    "stages": [{"name": "stage1", "status": "done", "iteration": 2, "iterations_total": 2}],
     "message": "stage 2: iteration 3 of 4",
     "eta_s": 12.5,
 }
@@ -38,9 +38,8 @@ def test_requeue_keeps_the_attempt_and_the_progress_history(store: JobStore) -> 
     assert queued.finished is None
     assert REASON in queued.progress["message"]
     assert "attempt 1 of 3" in queued.progress["message"]
-    assert {k: v for k, v in queued.progress.items() if k != "message"} == {
-        k: v for k, v in PROGRESS.items() if k != "message"
-    }
+    stored = ProgressRecord.from_json(PROGRESS)
+    assert queued.progress_record == stored.with_message(queued.progress["message"])
     assert store.get_job(job.id) == queued
     again = store.claim("w2", 30)
     assert (again.id, again.attempt, again.worker_id) == (job.id, 2, "w2")

@@ -2,6 +2,8 @@
 
 Imports only the standard library (and, for PostgreSQL, the psycopg driver, lazily).
 The service enqueues through this package and never imports the rest of `worker`.
+A job's status changes only as `JOB_TRANSITIONS` allows (else `ForbiddenTransition`), and
+its progress is a `ProgressRecord`, the one shape the worker writes and everyone reads.
 """
 
 from __future__ import annotations
@@ -23,11 +25,16 @@ from ._contract import (
     TokenStatus,
     Upload,
 )
+from ._transitions import JOB_TRANSITIONS, Actor, ForbiddenTransition
+from .progress_record import ProgressRecord, StageMetrics, StageProgress, StageStatus
 
 __all__ = [
+    "JOB_TRANSITIONS",
+    "Actor",
     "Dataset",
     "DatasetStatus",
     "ErrorKind",
+    "ForbiddenTransition",
     "Heartbeat",
     "IllegalTransition",
     "Job",
@@ -35,6 +42,10 @@ __all__ = [
     "JobStatus",
     "JobStore",
     "NotFound",
+    "ProgressRecord",
+    "StageMetrics",
+    "StageProgress",
+    "StageStatus",
     "StoreError",
     "StoreUnavailable",
     "TokenInfo",

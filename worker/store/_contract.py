@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import enum
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
+
+from .progress_record import ProgressRecord
 
 __all__ = [
     "Dataset",
@@ -95,8 +98,8 @@ class Job:
     `attempt` counts the claims of this job (0 while never started); a lease that expires, or
     a `requeue` after its process died, hands the job to the next claimer with `attempt + 1`,
     up to `max_attempts` (`release` gives the attempt back instead).
-    `progress` is the worker's last progress document (progress, stage, stages, message,
-    eta_s).  `worker_id` is the current holder, or the last one once the job is finished.
+    `progress` is the JSON of the worker's last `ProgressRecord` (`progress_record` reads
+    it).  `worker_id` is the current holder, or the last one once the job is finished.
     """
 
     id: str
@@ -117,6 +120,11 @@ class Job:
     started: datetime | None
     updated: datetime
     finished: datetime | None
+
+    @property
+    def progress_record(self) -> ProgressRecord:
+        """The stored progress, as its record."""
+        return ProgressRecord.from_json(self.progress)
 
 
 @dataclass(frozen=True)
@@ -190,7 +198,12 @@ class TokenInfo:
 
 
 class JobStore(ABC):
-    """The job table (the truth), datasets, uploads and API tokens of one deployment."""
+    """The job table (the truth), datasets, uploads and API tokens of one deployment.
+
+    A job's status changes only as `worker.store.JOB_TRANSITIONS` allows, for the actor
+    asking (submitter, worker, supervisor); any other change raises `ForbiddenTransition`
+    (an `IllegalTransition`) and leaves the job as it was.
+    """
 
     # -- jobs -------------------------------------------------------------------------
     @abstractmethod
@@ -232,9 +245,10 @@ class JobStore(ABC):
         job_id: str,
         worker_id: str,
         lease_s: float,
-        progress: dict[str, Any] | None = None,
+        progress: ProgressRecord | Mapping[str, Any] | None = None,
     ) -> Heartbeat:
-        """Renew the lease and store `progress`; tells whether a cancel was requested."""
+        """Renew the lease and store `progress` (a record, or its JSON, which is checked:
+        ValueError when it is not one); tells whether a cancel was requested."""
 
     @abstractmethod
     def finish(self, job_id: str, worker_id: str, result_path: str) -> Job:

@@ -14,7 +14,8 @@ from datetime import UTC, datetime
 from typing import Any
 
 from ._contract import StoreUnavailable
-from ._sql import SqlJobStore, _json_text, _Tx
+from ._sql import SqlJobStore
+from ._sqlbase import _json_text, _Tx
 
 __all__ = ["PostgresJobStore"]
 
@@ -103,7 +104,8 @@ class PostgresJobStore(SqlJobStore):
     def _now(self, tx: _Tx) -> datetime:
         row = tx.one("SELECT now() AS now")
         assert row is not None
-        return row["now"].astimezone(UTC)
+        now: datetime = row["now"]
+        return now.astimezone(UTC)
 
     def _unavailable_errors(self) -> tuple[type[BaseException], ...]:
         return (self._driver.OperationalError,)  # connection lost, server shutting down

@@ -11,7 +11,8 @@ from pathlib import Path
 from typing import Any
 
 from ._contract import StoreUnavailable
-from ._sql import SqlJobStore, _json_text, _Tx
+from ._sql import SqlJobStore
+from ._sqlbase import _json_text, _Tx
 
 __all__ = ["SQLiteJobStore"]
 

@@ -7,26 +7,22 @@
 
 (function () {
   const TERMINAL = new Set(["succeeded", "failed", "cancelled"]);
-  const STAGE_TITLES = {
-    calibration: "Geometric calibration",
-    stage1: "Stage 1 · ePIE, positions fixed",
-    stage2: "Stage 2 · constrained GD",
-    stage3: "Stage 3 · plain GD for HPF",
-    stage4: "Stage 4 · refinement",
-  };
   const EVENT_NAMES = ["message", "status", "progress", "update", "end", "done"];
   const PREVIEW_REFRESH_MS = 5000;
 
-  function stageTitle(name, mode) {
-    if (!name) return "—";
-    if ((name === "stage2" || name === "stage3") && (mode === "gd" || mode === "none")) {
-      return "Stage " + name.slice(-1) + " · " + (mode === "gd" ? "plain GD" : "ePIE, positions fixed");
-    }
-    return STAGE_TITLES[name] || name;
+  // A stage's title comes with the job's progress record (written by the worker): the page
+  // keeps no table of its own.
+  function titleOf(stage) {
+    const text = stage ? String(stage.title || stage.name || "") : "";
+    return text ? text.charAt(0).toUpperCase() + text.slice(1) : "—";
   }
 
-  function modeOf(doc) {
-    return doc && doc.config ? doc.config.mode : undefined;
+  function currentTitle(doc) {
+    const stages = Array.isArray(doc.stages) ? doc.stages : [];
+    const current = stages.find(function (s) {
+      return s && s.name === doc.stage;
+    });
+    return doc.stage ? titleOf(current || { name: doc.stage }) : "—";
   }
 
   function fmt(value, digits) {
@@ -90,12 +86,12 @@
   }
 
   // ---- job page --------------------------------------------------------------------
-  function stageRow(stage, mode) {
+  function stageRow(stage) {
     const tr = document.createElement("tr");
     tr.dataset.stage = stage.name;
     const th = document.createElement("th");
     th.scope = "row";
-    th.textContent = stageTitle(stage.name, mode);
+    th.textContent = titleOf(stage);
     const tdStatus = document.createElement("td");
     const badge = document.createElement("span");
     badge.dataset.field = "stage-status";
@@ -103,7 +99,7 @@
     const tdIter = document.createElement("td");
     const bar = document.createElement("progress");
     bar.dataset.field = "stage-progress";
-    bar.setAttribute("aria-label", stageTitle(stage.name, mode) + " iterations");
+    bar.setAttribute("aria-label", titleOf(stage) + " iterations");
     const count = document.createElement("span");
     count.dataset.field = "stage-count";
     tdIter.append(bar, " ", count);
@@ -115,7 +111,7 @@
     return tr;
   }
 
-  function updateStages(root, stages, mode) {
+  function updateStages(root, stages) {
     const body = field(root, "stages");
     if (!body || !Array.isArray(stages) || stages.length === 0) return;
     const empty = body.querySelector("tr.empty");
@@ -124,7 +120,7 @@
       if (!stage || !stage.name) continue;
       let tr = body.querySelector('tr[data-stage="' + CSS.escape(stage.name) + '"]');
       if (!tr) {
-        tr = stageRow(stage, mode);
+        tr = stageRow(stage);
         body.appendChild(tr);
       }
       const total = Math.max(1, Number(stage.iterations_total) || 0);
@@ -170,7 +166,7 @@
     root.dataset.status = status;
     setStatusBadge(field(root, "status"), status);
     setProgress(root, doc);
-    setText(field(root, "stage-title"), stageTitle(doc.stage, modeOf(doc)));
+    setText(field(root, "stage-title"), currentTitle(doc));
     setText(field(root, "message"), doc.message ? String(doc.message) : "");
     const eta = Number(doc.eta_s);
     setText(
@@ -183,7 +179,7 @@
       setText(errorBox, error);
       errorBox.hidden = !error;
     }
-    updateStages(root, doc.stages, modeOf(doc));
+    updateStages(root, doc.stages);
     if (doc.attempt !== undefined) {
       const attempt = field(root, "attempt");
       if (attempt && doc.max_attempts) setText(attempt, doc.attempt + " of " + doc.max_attempts);
@@ -303,7 +299,7 @@
             tr.dataset.status = doc.status;
             setStatusBadge(field(tr, "status"), String(doc.status));
             setProgress(tr, doc);
-            setText(field(tr, "stage"), stageTitle(doc.stage, modeOf(doc)));
+            setText(field(tr, "stage"), currentTitle(doc));
           } catch (err) {
             /* keep the last state; try again next tick */
           }
