@@ -13,13 +13,13 @@ from fastapi import FastAPI
 
 from service import datasets, jobs, meta, problems, results, uploads
 from service.deps import off_loop
-from service.layout import Layout
 from service.limits import MAX_JSON_BODY_BYTES
 from service.middleware import BodyLimitMiddleware, RequestIdMiddleware
 from service.settings import Settings, is_loopback
 from service.state import ServiceState
 from service.ui import router as ui_router
 from worker.store import DatasetStatus, open_store
+from worker.store.layout import Layout
 
 __all__ = ["OpenModeRefused", "check_open_mode", "create_app", "openapi_json"]
 
@@ -80,7 +80,7 @@ async def _maintain(state: ServiceState, uploading: list[str]) -> None:
 @contextlib.asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
-    layout = Layout(settings.storage_dir.resolve())
+    layout = Layout(await off_loop(settings.storage_dir.resolve))
     await off_loop(layout.create)
     store = await off_loop(open_store, settings.store_url)
     state = ServiceState(settings=settings, store=store, layout=layout)

@@ -11,11 +11,7 @@ file, the scan shape of a frame stack, ...) used by the format probe and, unless
 config names its own ``data`` section, by the jobs on this dataset.
 """
 
-import logging
-import os
-import secrets
 import shutil
-import stat as stat_mode
 from datetime import datetime
 from pathlib import Path
 from typing import Annotated, Any, Self
@@ -24,14 +20,17 @@ from fastapi import APIRouter, Query, Request, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from icgd_core.config import DataConfig, DataFormat
-from icgd_core.io.fileset import FileRole, FileSetError, assign_roles, header_name_for
+from icgd_core.io import DatasetError
+from icgd_core.io.fileset import FileRole, FileSetError, assign_roles, data_file
 from service.deps import CurrentUser, off_loop
-from service.layout import check_file_name
 from service.limits import MAX_METADATA_BYTES, MAX_PAGE_LIMIT, MAX_PAGE_OFFSET, bounded_json
 from service.problems import PROBLEM_RESPONSES, FieldError, Problem, validation_problem
+from service.quotas import check_quotas
+from service.sources import resolve_source, source_files
 from service.state import ServiceState, StateDep
 from service.uploads import create_file_upload, upload_url
 from worker.store import Dataset, DatasetStatus, Upload
+from worker.store.layout import check_file_name, new_key, path_names, scrub_paths
 
 __all__ = [
     "DatasetCreate",
@@ -47,8 +46,6 @@ __all__ = [
 router = APIRouter(prefix="/v1/datasets", tags=["datasets"], responses=PROBLEM_RESPONSES)
 
 _MAX_FILES = 64
-_log = logging.getLogger("icgd.service")
-_QUOTA_PAGE = 500
 
 
 class FileDeclaration(BaseModel):
@@ -188,17 +185,17 @@ def dataset_document(request: Request, dataset: Dataset, uploads: list[Upload]) 
                 complete=done,
             )
         )
-    names = {str(e["path"]): e["name"] for e in dataset.files if e.get("path")}
-    names.update({u.path: u.file_name for u in uploads if u.path})
-    info = None if dataset.info is None else _scrubbed(dataset.info, names)
-    if info is not None and "path" in info and dataset.files:
-        info["path"] = _data_entry(dataset.files)["name"]
+    names = path_names(dataset.files)
+    names.update(path_names({"path": u.path, "name": u.file_name} for u in uploads))
+    info = None if dataset.info is None else scrub_paths(dataset.info, names)
+    if info is not None and "path" in info:
+        info["path"] = _data_name(dataset.files)
     return DatasetDocument(
         id=dataset.id,
         name=dataset.name,
         owner=dataset.owner,
         status=dataset.status,
-        reason=None if dataset.reason is None else _scrubbed(dataset.reason, names),
+        reason=None if dataset.reason is None else scrub_paths(dataset.reason, names),
         info=info,
         files=files,
         metadata=dataset.metadata,
@@ -208,17 +205,12 @@ def dataset_document(request: Request, dataset: Dataset, uploads: list[Upload]) 
     )
 
 
-def _scrubbed(value: Any, names: dict[str, str]) -> Any:
-    """``value`` with every server path in ``names`` replaced by the user's file name."""
-    if isinstance(value, str):
-        for path in sorted(names, key=len, reverse=True):
-            value = value.replace(path, names[path])
-        return value
-    if isinstance(value, dict):
-        return {k: _scrubbed(v, names) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_scrubbed(v, names) for v in value]
-    return value
+def _data_name(files: list[dict[str, Any]]) -> str | None:
+    """The user's name of the dataset's data file (none when the record has no data file)."""
+    try:
+        return str(data_file(files)["name"])
+    except DatasetError:
+        return None
 
 
 def _check_data_hints(metadata: dict[str, Any]) -> None:
@@ -231,10 +223,6 @@ def _check_data_hints(metadata: dict[str, Any]) -> None:
             FieldError(loc=list(e["loc"]), msg=e["msg"], type=e["type"]) for e in exc.errors()
         ]
         raise validation_problem(errors, prefix=("body", "metadata", "data")) from None
-
-
-def _data_entry(files: list[dict[str, Any]]) -> dict[str, Any]:
-    return next((e for e in files if e.get("role") == FileRole.DATA), files[0])
 
 
 def _data_format(metadata: dict[str, Any]) -> DataFormat:
@@ -268,196 +256,6 @@ def _with_roles(files: list[dict[str, Any]], roles: list[FileRole]) -> list[dict
     return sorted(tagged, key=lambda e: e["role"] != FileRole.DATA)
 
 
-def _source_files(path: Path, size: int) -> list[dict[str, Any]]:
-    """The record's files for a registered server-side ``path``: the data file, and the
-    Merlin ``.hdr`` the reader pairs with it (same stem, same folder, a regular file), or the
-    ``.mib`` when ``path`` is that ``.hdr``. Blocks (stat)."""
-
-    def entry(p: Path, role: FileRole, n: int | None = None) -> dict[str, Any]:
-        n = p.stat().st_size if n is None else n
-        return {"name": p.name, "size": n, "sha256": None, "path": str(p), "role": role.value}
-
-    data = entry(path, FileRole.DATA, size)
-    if not path.is_file():
-        return [data]
-    if path.suffix.lower() == ".hdr":
-        mibs = [path.with_suffix(s) for s in (".mib", ".MIB")]
-        mib = next((m for m in mibs if m.is_file() and not m.is_symlink()), None)
-        if mib is None:
-            return [data]  # the probe says which .mib it expects
-        if header_name_for(mib.name, [path.name]) == path.name:
-            return [entry(mib, FileRole.DATA), entry(path, FileRole.HEADER, size)]
-        return [data]
-    siblings = [path.with_suffix(s).name for s in (".hdr", ".HDR")]
-    present = [n for n in siblings if (path.parent / n).is_file()]
-    header = header_name_for(path.name, present)
-    if header is None or (path.parent / header).is_symlink():
-        return [data]
-    return [data, entry(path.parent / header, FileRole.HEADER)]
-
-
-def _resolve_source(state: ServiceState, raw: str) -> tuple[Path, int]:
-    """The resolved path and size of a server-side source, or a problem naming the field."""
-    roots = state.settings.allowed_source_roots
-    if not roots:
-        raise Problem(
-            403,
-            "source.path: this server does not register server-side files; its administrator "
-            "can allow folders with ICGD_ALLOWED_SOURCE_ROOTS, or upload the file instead",
-            slug="forbidden-source",
-        )
-    path = Path(raw)
-    if not path.is_absolute():
-        raise validation_problem(
-            [
-                FieldError(
-                    loc=["source", "path"],
-                    msg=f"{raw!r} must be an absolute path",
-                    type="value_error",
-                )
-            ],
-            prefix=("body",),
-        )
-    resolved = path.resolve()
-    if not _inside(resolved, roots):
-        raise Problem(
-            403,
-            f"source.path: {raw!r} is not inside an allowed source root "
-            f"({', '.join(str(r) for r in roots)}); move the file there or upload it",
-            slug="forbidden-source",
-        )
-    storage = state.layout.root.resolve()
-    if resolved == storage or storage in resolved.parents or resolved in storage.parents:
-        # Other users' uploads, results and the job store live there, whatever the roots say.
-        raise Problem(
-            403,
-            f"source.path: {raw!r} is inside (or holds) this server's own storage, which is "
-            "never registered; upload the file instead",
-            slug="forbidden-source",
-        )
-    if not resolved.exists():
-        raise validation_problem(
-            [
-                FieldError(
-                    loc=["source", "path"],
-                    msg=f"{raw!r} does not exist on the server",
-                    type="value_error",
-                )
-            ],
-            prefix=("body",),
-        )
-    try:
-        if resolved.is_dir():
-            size = _folder_size(resolved, raw, roots, state.settings.max_source_entries)
-        else:
-            size = resolved.stat().st_size
-    except OSError as exc:
-        _log.warning("cannot read the source %s: %s", resolved, exc)
-        raise validation_problem(
-            [
-                FieldError(
-                    loc=["source", "path"],
-                    msg=f"{raw!r} cannot be read by the server (permissions or I/O error)",
-                    type="value_error",
-                )
-            ],
-            prefix=("body",),
-        ) from None
-    return resolved, size
-
-
-def _inside(path: Path, roots: list[Path]) -> bool:
-    return any(path == root or root in path.parents for root in roots)
-
-
-def _folder_size(folder: Path, raw: str, roots: list[Path], max_entries: int) -> int:
-    """Bytes of the files under ``folder`` (a zarr store), walked without following symlinks
-    and at most ``max_entries`` entries; a symlink leading outside the roots is refused."""
-    size = entries = 0
-    pending = [folder]
-    while pending:
-        current = pending.pop()
-        with os.scandir(current) as it:
-            for entry in it:
-                entries += 1
-                if entries > max_entries:
-                    raise Problem(
-                        413,
-                        f"source.path: {raw!r} holds more than {max_entries} files and folders, "
-                        "the most this server registers (setting ICGD_MAX_SOURCE_ENTRIES); "
-                        "store the data in fewer, larger chunks",
-                        slug="source-too-large",
-                    )
-                info = entry.stat(follow_symlinks=False)
-                if stat_mode.S_ISLNK(info.st_mode):
-                    try:
-                        target = Path(entry.path).resolve(strict=True)
-                    except (OSError, RuntimeError):  # dangling or a loop
-                        target = None
-                    if target is None or not _inside(target, roots):
-                        shown = Path(raw) / Path(entry.path).relative_to(folder)
-                        raise Problem(
-                            403,
-                            f"source.path: {str(shown)!r} is a symbolic link leading outside "
-                            "the allowed source roots (or nowhere); replace it with the data "
-                            "itself",
-                            slug="forbidden-source",
-                        )
-                    if target.is_file():
-                        size += target.stat().st_size
-                elif stat_mode.S_ISDIR(info.st_mode):
-                    pending.append(Path(entry.path))
-                elif stat_mode.S_ISREG(info.st_mode):
-                    size += info.st_size
-    return size
-
-
-async def _declared_bytes(state: ServiceState, owner: str | None) -> int:
-    """The sizes all datasets (of ``owner``, when given) declare, in bytes."""
-    total = offset = 0
-    while True:
-        page = await off_loop(
-            state.store.list_datasets, owner=owner, limit=_QUOTA_PAGE, offset=offset
-        )
-        total += sum(int(f.get("size") or 0) for d in page for f in d.files)
-        offset += len(page)
-        if len(page) < _QUOTA_PAGE:
-            return total
-
-
-async def _check_quotas(state: ServiceState, user: str, sizes: list[tuple[str, str, int]]) -> None:
-    """Refuse a new dataset whose files ``(field, name, size)`` break a size limit of the
-    server: per file (413), per user (413) or for the whole server (507). Nothing is read."""
-    settings = state.settings
-    for field, name, size in sizes:
-        if size > settings.max_upload_bytes:
-            raise Problem(
-                413,
-                f"{field}: {name!r} has {size} bytes; this server accepts at most "
-                f"{settings.max_upload_bytes} bytes per file (setting ICGD_MAX_UPLOAD_BYTES)",
-                slug="too-large",
-            )
-    need = sum(size for _, _, size in sizes)
-    used = await _declared_bytes(state, user)
-    if used + need > settings.max_user_bytes:
-        raise Problem(
-            413,
-            f"your datasets hold {used} bytes and this one needs {need}, more than the "
-            f"{settings.max_user_bytes} bytes each user may store (setting "
-            "ICGD_MAX_USER_BYTES); delete datasets you no longer need",
-            slug="user-quota-exceeded",
-        )
-    used = await _declared_bytes(state, None)
-    if used + need > settings.max_storage_bytes:
-        raise Problem(
-            507,
-            f"the server's datasets hold {used} bytes and this one needs {need}, more than the "
-            f"{settings.max_storage_bytes} bytes it may store (setting ICGD_MAX_STORAGE_BYTES); "
-            "try again once space is freed",
-            slug="insufficient-storage",
-        )
-
-
 @router.post(
     "",
     status_code=201,
@@ -476,11 +274,11 @@ async def create_dataset(
     the dataset becomes ``ready`` (or ``invalid`` with the reason) after the last byte."""
     _check_data_hints(body.metadata)
     if body.source is not None:
-        path, size = await off_loop(_resolve_source, state, body.source.path)
-        files = await off_loop(_source_files, path, size)
+        path, size = await off_loop(resolve_source, state, body.source.path)
+        files = await off_loop(source_files, path, size)
         async with state.quota_lock:
             sizes = [("source.path", f["name"], int(f["size"])) for f in files]
-            await _check_quotas(state, user, sizes)
+            await check_quotas(state, user, sizes)
             dataset = await off_loop(
                 state.store.create_dataset, user, body.name, files, body.metadata
             )
@@ -491,7 +289,7 @@ async def create_dataset(
         roles = _assign_roles(body)
         async with state.quota_lock:
             sizes = [(f"files.{i}.size", f.name, f.size) for i, f in enumerate(body.files)]
-            await _check_quotas(state, user, sizes)
+            await check_quotas(state, user, sizes)
             need = sum(f.size for f in body.files)
             free = (await off_loop(shutil.disk_usage, state.layout.root)).free
             if need > free:
@@ -500,7 +298,7 @@ async def create_dataset(
                     f"the server has {free} bytes free, the files need {need}; try again later",
                     slug="insufficient-storage",
                 )
-            folder = state.layout.datasets / secrets.token_hex(16)
+            key = new_key()
             # Each file keeps its declared name in the dataset's own folder: the readers find a
             # header beside its data file by that name, and never look outside the folder.
             files = _with_roles(
@@ -509,7 +307,7 @@ async def create_dataset(
                         "name": f.name,
                         "size": f.size,
                         "sha256": f.sha256,
-                        "path": str(folder / f.name),
+                        "path": str(state.layout.dataset_file(key, f.name)),
                     }
                     for f in body.files
                 ],

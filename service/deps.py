@@ -14,11 +14,11 @@ from typing import Annotated, Any, Literal, TypeVar
 import anyio.to_thread
 from fastapi import Depends, Request
 
-from service.layout import Layout
 from service.problems import Problem
 from service.sessions import COOKIE, ENDED_FILE, KEY_FILE, Session, SessionKeeper
 from service.settings import Settings, get_settings, is_loopback
 from worker.store import JobStore, TokenInfo, TokenStatus
+from worker.store.layout import Layout
 
 __all__ = [
     "CurrentUser",

@@ -3,7 +3,6 @@
 import functools
 import logging
 import os
-import secrets
 from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
@@ -15,7 +14,7 @@ from service.deps import off_loop
 from service.limits import MAX_JSON_BODY_BYTES, MAX_METADATA_BYTES, MAX_PAGE_LIMIT
 from service.problems import Problem
 from service.state import ServiceState, StateDep
-from service.uploads import CHECKSUM_ALGORITHMS, TUS_EXTENSIONS, TUS_VERSION
+from service.tus import CHECKSUM_ALGORITHMS, TUS_EXTENSIONS, TUS_VERSION
 
 __all__ = ["ServiceInfo", "router", "software_version"]
 
@@ -50,7 +49,7 @@ async def healthz() -> dict[str, str]:
 
 
 def _check_storage(state: ServiceState) -> None:
-    probe = state.layout.root / f".readyz-{secrets.token_hex(4)}"
+    probe = state.layout.readiness_probe_file()
     fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     try:
         os.write(fd, b"ok")

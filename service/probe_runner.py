@@ -24,6 +24,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from worker.store.layout import path_names, scrub_paths
+
 __all__ = [
     "DEFAULT_PROBE_MEMORY_BYTES",
     "ProbeLimits",
@@ -161,14 +163,13 @@ def run_probe(
         "cpu_s": limits.cpu_s,
         "memory_bytes": limits.memory_bytes,
     }
-    names = {str(path): name}
     if files:
         request["files"] = [
             {"name": str(e["name"]), "path": str(e["path"]), "role": e.get("role")}
             for e in files
             if e.get("path")
         ]
-        names.update({f["path"]: f["name"] for f in request["files"]})
+    names = path_names([{"path": str(path), "name": name}, *request.get("files", ())])
     try:
         done = subprocess.run(
             _child_command(),
@@ -192,9 +193,7 @@ def run_probe(
     if answer.get("memory"):
         return ProbeOutcome(None, _memory_reason(name, limits))
     message = str(answer.get("reason") or "the file cannot be read")
-    for server_path in sorted(names, key=len, reverse=True):
-        message = message.replace(server_path, names[server_path])
-    return ProbeOutcome(None, message)
+    return ProbeOutcome(None, scrub_paths(message, names))
 
 
 def _answer(stdout: bytes) -> dict[str, Any] | None:

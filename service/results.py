@@ -1,5 +1,6 @@
 """Results of a job: a manifest, the zarr v3 store served read-only, a streamed zip, previews
-and the report (``report.html``, self-contained, written by the worker next to the previews).
+and the report (self-contained HTML, written by the worker next to the previews); every file
+is where `worker.store.layout.Layout` puts it.
 
 ``/v1/jobs/{id}/results/zarr/`` is a plain read-only HTTP view of the job's ``results.zarr``
 folder: GET and HEAD with byte ranges (``bytes=a-b``, ``a-``, suffix ``-n``), 404 for keys
@@ -21,10 +22,10 @@ from pydantic import BaseModel
 
 from service.deps import CurrentUser, off_loop
 from service.jobs import owned_job
-from service.layout import PREVIEW_NAMES, Layout, safe_join
 from service.problems import PROBLEM_RESPONSES, Problem
 from service.state import StateDep
 from worker.store import Job
+from worker.store.layout import PREVIEW_NAMES, Layout, safe_join
 
 __all__ = ["ArrayEntry", "ResultsManifest", "router"]
 
@@ -33,7 +34,6 @@ router = APIRouter(prefix="/v1/jobs", tags=["results"], responses=PROBLEM_RESPON
 _RANGE = re.compile(r"^\s*([0-9]{0,19})\s*-\s*([0-9]{0,19})\s*$")  # ASCII, int64
 _ZIP_BLOCK = 4 * 2**20
 _ZIP64_FROM = 2**31
-_REPORT = "report.html"
 # the report is self-contained: inline styles and data: images, nothing else may load or run
 _REPORT_HEADERS = {
     "Cache-Control": "no-cache",
@@ -85,6 +85,12 @@ def _results_dir(layout: Layout, job: Job) -> Path:
     return path
 
 
+def _written(layout: Layout, job_id: str) -> tuple[list[str], bool]:
+    """The previews (PNG) the job has, by name, and whether it has a report. Blocks (stat)."""
+    previews = [n for n in PREVIEW_NAMES if layout.preview_file(job_id, n).is_file()]
+    return previews, layout.report_file(job_id).is_file()
+
+
 def _manifest(root: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     import zarr
 
@@ -114,16 +120,12 @@ async def results_manifest(
     root = await off_loop(_results_dir, state.layout, job)
     attributes, arrays = await off_loop(_manifest, root)
     base = str(request.url_for("results_manifest", job_id=job.id))
-    previews_dir = state.layout.previews_dir(job.id)
+    written, has_report = await off_loop(_written, state.layout, job.id)
     previews = {
-        name: str(request.url_for("results_preview", job_id=job.id, name=name))
-        for name in PREVIEW_NAMES
-        if (previews_dir / f"{name}.png").is_file()
+        name: str(request.url_for("results_preview", job_id=job.id, name=name)) for name in written
     }
     report = (
-        {"report": str(request.url_for("results_report", job_id=job.id))}
-        if (state.layout.job_dir(job.id) / _REPORT).is_file()
-        else {}
+        {"report": str(request.url_for("results_report", job_id=job.id))} if has_report else {}
     )
     return ResultsManifest(
         job_id=job.id,
@@ -237,21 +239,20 @@ class _Sink:
         return out
 
 
-def _zip_members(job_dir: Path, results: Path) -> list[tuple[Path, str]]:
+def _zip_members(layout: Layout, job_id: str, results: Path) -> list[tuple[Path, str]]:
+    """The files of the zip and their names in it: the results store (from ``results``, which
+    may lie elsewhere), the previews (PNG, SVG) and the report, named as in the job's folder.
+    Blocks (walks the store)."""
+    job_dir = layout.job_dir(job_id)
+    store_name = layout.results_dir(job_id).relative_to(job_dir).as_posix()
     members = [
-        (p, "results.zarr/" + p.relative_to(results).as_posix())
+        (p, f"{store_name}/{p.relative_to(results).as_posix()}")
         for p in sorted(results.rglob("*"))
         if p.is_file()
     ]
-    previews = job_dir / "previews"
-    members += [
-        (previews / f"{n}{suffix}", f"previews/{n}{suffix}")
-        for n in PREVIEW_NAMES
-        for suffix in (".png", ".svg")
-        if (previews / f"{n}{suffix}").is_file()
-    ]
-    if (job_dir / _REPORT).is_file():
-        members.append((job_dir / _REPORT, _REPORT))
+    extras = [layout.preview_file(job_id, n, s) for n in PREVIEW_NAMES for s in (".png", ".svg")]
+    extras.append(layout.report_file(job_id))
+    members += [(p, p.relative_to(job_dir).as_posix()) for p in extras if p.is_file()]
     return members
 
 
@@ -283,7 +284,7 @@ async def results_zip(job_id: str, state: StateDep, user: CurrentUser) -> Stream
     ``previews/*.png`` and ``*.svg``, and ``report.html``."""
     job = await owned_job(state, job_id, user)
     root = await off_loop(_results_dir, state.layout, job)
-    members = await off_loop(_zip_members, state.layout.job_dir(job.id), root)
+    members = await off_loop(_zip_members, state.layout, job.id, root)
     return StreamingResponse(
         _zip_stream(members),
         media_type="application/zip",
@@ -303,8 +304,8 @@ async def results_preview(
     """``phase``, ``amplitude``, ``probe``, ``positions`` (corrections as a quiver) or
     ``error`` (the error curve), as written by the worker."""
     job = await owned_job(state, job_id, user)
-    path = state.layout.previews_dir(job.id) / f"{name}.png"
-    if name not in PREVIEW_NAMES or not await off_loop(path.is_file):
+    path = state.layout.preview_file(job.id, name) if name in PREVIEW_NAMES else None
+    if path is None or not await off_loop(path.is_file):
         raise Problem(
             404,
             f"job {job.id} has no preview {name!r} (previews: {', '.join(PREVIEW_NAMES)}; "
@@ -324,7 +325,7 @@ async def results_report(job_id: str, state: StateDep, user: CurrentUser) -> Fil
     """One HTML page with the config, the calibration record, the timings, the plots and the
     precision analysis, as written by the worker with the results."""
     job = await owned_job(state, job_id, user)
-    path = state.layout.job_dir(job.id) / _REPORT
+    path = state.layout.report_file(job.id)
     if not await off_loop(path.is_file):
         raise Problem(
             404,

@@ -12,9 +12,9 @@ from fastapi import Depends, Request
 
 from service.deps import off_loop
 from service.ingest import finalize_dataset
-from service.layout import Layout
 from service.settings import Settings
 from worker.store import DatasetStatus, IllegalTransition, JobStore, NotFound
+from worker.store.layout import Layout
 
 __all__ = ["ServiceState", "StateDep", "get_state"]
 

@@ -17,9 +17,8 @@ callback honours cancel, stop and a lost lease after each block.
 User errors (`DatasetError`, an invalid config, a `ConfigError`, a `CalibrationError` about
 the data, a file no reader can parse) fail the job as `user_error`, anything else as
 `system_error`, whose detail names only a reference to the log record with the traceback.
-Results: `<storage>/jobs/<id>/results.zarr` (atomic) and
-`previews/*.png`; checkpoints: `<storage>/jobs/<id>/checkpoint` every `checkpoint_every`
-iterations, used on a later attempt.
+Where it writes is `worker.store.layout.Layout`: the results store (atomic), the previews and
+the report; a checkpoint every `checkpoint_every` iterations, used on a later attempt.
 """
 
 from __future__ import annotations
@@ -49,6 +48,7 @@ from worker._protocol import SPEC_ENV, ChildExit, ChildSpec
 from worker.previews import write_previews
 from worker.progress import ProgressTracker, StageSpec
 from worker.store import ErrorKind, JobStatus, JobStore, StoreError, open_store
+from worker.store.layout import Layout, path_names, scrub_paths
 
 __all__ = ["main", "run_job", "stage_specs"]
 
@@ -96,7 +96,7 @@ def stage_specs(config: ReconstructionConfig) -> tuple[list[StageSpec], int]:
     if config.calibration.enabled:
         specs.append(StageSpec(Stage.CALIBRATION.value, Stage.CALIBRATION.title, 1))
     plan = stage_plan(config)
-    specs += [StageSpec(s.value, s.title, end - first) for s, first, end in plan]
+    specs += [StageSpec(s.value, s.title_in(config.mode), end - first) for s, first, end in plan]
     return specs, (plan[-1][2] if plan else 0)
 
 
@@ -155,11 +155,7 @@ def _data_entry(record: Any, dataset_id: str) -> dict[str, Any]:
 
 def _named(message: str, entry: dict[str, Any], files: list[dict[str, Any]] | None) -> str:
     """`message` with the server path of every file of the dataset replaced by its name."""
-    names = {str(entry["path"]): str(entry.get("name") or Path(entry["path"]).name)}
-    names.update({str(e["path"]): str(e["name"]) for e in files or () if e.get("path")})
-    for path in sorted(names, key=len, reverse=True):
-        message = message.replace(path, names[path])
-    return message
+    return scrub_paths(message, path_names([entry, *(files or ())]))
 
 
 class _Heartbeater:
@@ -223,9 +219,10 @@ class _Job:
 
     def __init__(self, store: JobStore, spec: ChildSpec, flags: _Flags) -> None:
         self.store, self.spec, self.flags = store, spec, flags
-        self.dir = Path(spec.storage_dir) / "jobs" / spec.job_id
-        self.checkpoint_dir = self.dir / "checkpoint"
-        self.results_path = self.dir / "results.zarr"
+        self.layout = Layout(Path(spec.storage_dir))
+        self.dir = self.layout.job_dir(spec.job_id)
+        self.checkpoint_dir = self.layout.checkpoint_dir(spec.job_id)
+        self.results_path = self.layout.results_dir(spec.job_id)
         self.heart: _Heartbeater | None = None
         self.tracker: ProgressTracker | None = None
 
@@ -247,7 +244,7 @@ class _Job:
         return ChildExit.STOPPED if action == "release" else ChildExit.SETTLED
 
     def _write(self, result: Any, attrs: dict[str, Any]) -> str:
-        """Results store (with the precision analysis), then plots and report.html (best
+        """Results store (with the precision analysis), then plots and the report (best
         effort: a failed plot or report is logged, the results stand)."""
         from worker.report import analyse_precision, write_report
 
@@ -264,12 +261,16 @@ class _Job:
         )
         plots: dict[str, Path] = {}
         try:
-            plots = write_previews(result, self.dir / "previews")
+            plots = write_previews(result, self.layout.previews_dir(self.spec.job_id))
         except Exception:
             _log.exception("job %s: previews not written", self.spec.job_id)
         try:
             write_report(
-                result, self.dir / "report.html", attrs=attrs, plots=plots, precision=precision
+                result,
+                self.layout.report_file(self.spec.job_id),
+                attrs=attrs,
+                plots=plots,
+                precision=precision,
             )
         except Exception:
             _log.exception("job %s: report not written", self.spec.job_id)
@@ -443,6 +444,9 @@ class _Job:
             report.error,
             report.position_update_rms_A,
         )
+        if report.message:  # a decision of the run (e.g. engine.upsample = auto's factor)
+            self.tracker.set_message(report.message)
+            _log.info("job %s: %s", self.spec.job_id, report.message)
         self.flags.check()
         if self.flags.stop.is_set() and report.stage is Stage.CALIBRATION:
             raise _Stop()  # no checkpoint exists before the first iteration

@@ -1,7 +1,9 @@
 """The previews of a reconstruction: the plots of `worker.plots` under the service's names.
 
-``<folder>/<name>.png`` for each of `PREVIEW_NAMES` (``phase, amplitude, probe, positions,
-error``, as `service.layout.PREVIEW_NAMES`), plus ``<name>.svg`` and ``<name>.thumb.png``.
+``<folder>/<name><suffix>`` for each of `worker.store.layout.PREVIEW_NAMES` (``phase,
+amplitude, probe, positions, error``) and `PREVIEW_SUFFIXES` (``.png``, ``.svg``,
+``.thumb.png``): the files `Layout.preview_file` names when ``folder`` is the job's
+`Layout.previews_dir`.
 """
 
 from __future__ import annotations
@@ -10,11 +12,10 @@ import os
 from pathlib import Path
 from typing import Any
 
-from worker.plots import PLOT_NAMES, write_plots
+from worker.plots import write_plots
+from worker.store.layout import PREVIEW_NAMES
 
 __all__ = ["PREVIEW_NAMES", "write_previews"]
-
-PREVIEW_NAMES = PLOT_NAMES
 
 
 def write_previews(result: Any, folder: str | os.PathLike) -> dict[str, Path]:

@@ -1,4 +1,4 @@
-"""The job's outputs beyond the results store: the precision analysis and ``report.html``.
+"""The job's outputs beyond the results store: the precision analysis and the HTML report.
 
 `analyse_precision(result)` runs `icgd_core.analysis.precision_analysis` on the object's phase
 where it applies (a completed run, an atom-resolved pixel, a scanned region of a useful size);

@@ -38,6 +38,7 @@ from typing import IO
 
 from worker._protocol import SPEC_ENV, SYSTEM_CLOCK, ChildExit, ChildSpec, Clock
 from worker.store import ErrorKind, Job, JobStatus, JobStore, StoreError, open_store
+from worker.store.layout import Layout
 
 __all__ = ["Supervisor", "WorkerSettings", "describe_exit", "serve"]
 
@@ -145,6 +146,7 @@ class Supervisor:
             raise ValueError(f"slots must be an integer >= 1, got {slots!r}")
         self._url = store_url
         self._storage = Path(storage_dir).resolve()
+        self._layout = Layout(self._storage)
         self._n_slots = slots
         self._settings = settings or WorkerSettings()
         self._name = name or f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(3)}"
@@ -173,7 +175,7 @@ class Supervisor:
     # -- main loop ------------------------------------------------------------------------
     def run(self) -> None:
         """Serve until `stop()`; the running jobs are released on the way out."""
-        (self._storage / "jobs").mkdir(parents=True, exist_ok=True)
+        self._layout.jobs.mkdir(parents=True, exist_ok=True)
         store = open_store(self._url)
         _log.info("worker %s: %d slot(s), storage %s", self._name, self._n_slots, self._storage)
         last_sweep = -float("inf")
@@ -216,9 +218,8 @@ class Supervisor:
                 )
 
     def _spawn(self, job: Job, worker_id: str) -> None:
-        job_dir = self._storage / "jobs" / job.id
-        (job_dir / "logs").mkdir(parents=True, exist_ok=True)
-        log_path = job_dir / "logs" / f"attempt-{job.attempt}.log"
+        log_path = self._layout.log_file(job.id, job.attempt)
+        log_path.parent.mkdir(parents=True, exist_ok=True)
         spec = ChildSpec(
             store_url=self._url,
             storage_dir=str(self._storage),

@@ -1,6 +1,16 @@
-"""Analyses of reconstructions: the precision of atom-column positions (DESIGN §4.7) and the
-Cramér–Rao bounds of the scan positions (:mod:`.fisher`)."""
+"""Analyses of reconstructions: the precision of atom-column positions (DESIGN §4.7: columns
+found and fitted in :mod:`.columns`, species and bonds in :mod:`.bonds`, the ideal lattice in
+:mod:`.lattice`, the pipeline in :mod:`.precision`) and the Cramér–Rao bounds of the scan
+positions (:mod:`.fisher`)."""
 
+from icgd_core.analysis.bonds import BondStatistics, bond_statistics, classify_species
+from icgd_core.analysis.columns import (
+    ColumnFit,
+    ColumnFitOptions,
+    find_column_guesses,
+    fit_columns,
+    weak_phase_rad,
+)
 from icgd_core.analysis.fisher import (
     AffineBound,
     ScanBound,
@@ -14,21 +24,8 @@ from icgd_core.analysis.fisher import (
     rms_position_bound_A,
     scan_bound,
 )
-from icgd_core.analysis.precision import (
-    BondStatistics,
-    ColumnFit,
-    ColumnFitOptions,
-    LatticeFit,
-    PrecisionOptions,
-    PrecisionReport,
-    bond_statistics,
-    classify_species,
-    find_column_guesses,
-    fit_columns,
-    lattice_displacements,
-    precision_analysis,
-    weak_phase_rad,
-)
+from icgd_core.analysis.lattice import LatticeFit, lattice_displacements
+from icgd_core.analysis.precision import PrecisionOptions, PrecisionReport, precision_analysis
 
 __all__ = [
     "AffineBound",

@@ -1,4 +1,12 @@
-"""Simulated 4D-STEM datasets with known scan-position errors (the tests' ground truth)."""
+"""Simulated 4D-STEM datasets with known scan-position errors (the tests' ground truth).
+
+The package is callable: ``icgd_core.simulate(case, params, rng)`` is :func:`simulate` (the
+package and its main function share the name, and `icgd_core`'s public face offers both as
+``icgd_core.simulate``).
+"""
+
+import sys
+import types
 
 from icgd_core.simulate.errors import (
     ErrorCase,
@@ -36,3 +44,13 @@ __all__ = [
     "simulate",
     "transmission",
 ]
+
+
+class _CallablePackage(types.ModuleType):
+    """This package's module type: calling the package calls :func:`simulate` itself (a
+    static method holding the function, so nothing wraps it)."""
+
+    __call__ = staticmethod(simulate)
+
+
+sys.modules[__name__].__class__ = _CallablePackage

@@ -112,12 +112,12 @@ def test_a_failed_verification_names_no_exception(live, monkeypatch):
 
 
 def test_a_failed_write_names_no_server_path(live, monkeypatch):
-    import service.uploads
+    import service.upload_chunks
 
     def failing_write(self, blocks):
         raise OSError(errno.EIO, "Input/output error", "/srv/icgd/uploads/secret.part")
 
-    monkeypatch.setattr(service.uploads._Part, "write", failing_write)
+    monkeypatch.setattr(service.upload_chunks._Part, "write", failing_write)
     with live.client() as c:
         url = declare(c, {"a.bin": b"0123456789"})["files"][0]["upload_url"]
         r = patch(c, url, 0, b"0123456789")

@@ -22,6 +22,7 @@ from worker.plots.figures import (
     stage_boundaries,
     stage_boundaries_from_json,
 )
+from worker.store.layout import PREVIEW_NAMES
 
 __all__ = [
     "PLOT_NAMES",
@@ -33,7 +34,7 @@ __all__ = [
     "write_plots",
 ]
 
-PLOT_NAMES = ("phase", "amplitude", "probe", "positions", "error")
+PLOT_NAMES = PREVIEW_NAMES
 THUMB_PX = 320
 
 
