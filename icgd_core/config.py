@@ -19,6 +19,8 @@ from icgd_core.physics import (
 )
 
 __all__ = [
+    "UPSAMPLE_AUTO_MAX",
+    "UPSAMPLE_AUTO_THRESHOLD",
     "AberrationsConfig",
     "AffineConfig",
     "AnalysisConfig",
@@ -44,13 +46,27 @@ __all__ = [
     "ReconstructionConfig",
     "ScheduleConfig",
     "Stage2Remainder",
+    "Upsample",
     "check_geometry",
     "example_config",
 ]
 
 
 class ConfigError(ValueError):
-    """A config that cannot work with the given data; the message names the field and fix."""
+    """A config that cannot work with the given data; the message names the field and fix.
+
+    ``field`` is the dotted path of the field to change inside a `ReconstructionConfig`
+    (``experiment.scan_step_A``), so that a caller can point at it (the service's 422 ``loc``)
+    without reading the message; ``None`` when no single field is to blame.
+    """
+
+    def __init__(self, message: str, *, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field
+
+    def __reduce__(self):
+        """Pickle with the field (keyword-only, so the default reduction would drop it)."""
+        return (type(self), self.args, {"field": self.field})
 
 
 class _Strict(BaseModel):
@@ -268,6 +284,22 @@ class NoiseModel(StrEnum):
     the truth for counted data, where ``√I`` of sparse dark-field counts is biased."""
 
 
+class Upsample(StrEnum):
+    """``engine.upsample`` chosen from the data (an integer fixes it instead)."""
+
+    AUTO = "auto"
+    """1 or 2 by the rule of :attr:`EngineConfig.upsample`."""
+
+
+UPSAMPLE_AUTO_MAX = 2
+"""The largest factor ``engine.upsample = auto`` chooses: what geometry and memory checks assume."""
+
+UPSAMPLE_AUTO_THRESHOLD = 5.0
+"""``auto`` upsamples when the counts extrapolated beyond the detector edge are at least this
+many times their Poisson noise: the Rose criterion of a detectable signal (see
+:attr:`EngineConfig.upsample`)."""
+
+
 class EngineConfig(_Strict):
     """The ePIE engine."""
 
@@ -285,17 +317,33 @@ class EngineConfig(_Strict):
     """``amplitude`` (noise-free or high-count data), ``poisson`` (counted, dose-limited data:
     removes the scan expansion that sparse dark-field counts drive through ``amplitude``) or
     ``auto`` (``poisson`` when every intensity is a whole number)."""
-    upsample: Annotated[int, Field(ge=1, le=4)] = 1
+    upsample: Upsample | Annotated[int, Field(ge=1, le=4)] = Upsample.AUTO
     """Object grid this many times finer than the detector defines (``1 / (K Δk)``); the model's
     diffraction window grows to ``upsample × K`` and the frequencies beyond the detector are left
-    free. 2 for sharp atomic potentials at high counts, whose scattering beyond the detector
-    edge a coarse grid cannot hold (it biases the positions by 0.05–0.2 Å); at low dose (~10⁴
-    electrons per position) the free frequencies fit noise and 1 is better. Costs about
-    ``upsample²`` in time; [1, 4]."""
+    free. ``auto`` (1 or 2, chosen from the data before stage 1, recorded in the results'
+    ``upsample`` attribute): sharp atomic potentials scatter beyond the detector edge, which a
+    grid of the detector's pitch cannot hold (it biases the positions by 0.05–0.2 Å), while on
+    dose-limited data the free frequencies fit noise. The rule: extrapolate the mean pattern's
+    outer band beyond the edge (exponential fall-off, fitted per ring) to the counts ``S`` per
+    pattern that a 2× window would hold, and upsample when ``S`` is at least
+    :data:`UPSAMPLE_AUTO_THRESHOLD` (the Rose criterion) times its Poisson noise ``√S``;
+    uncounted data are taken as noise-free and upsampled when ``S`` is at least 10⁻⁴ of the
+    pattern. The memory check assumes 2 for ``auto``. An integer fixes it; [1, 4]; costs
+    about ``upsample²`` in time."""
     device: Device = Device.CPU
     """``cpu`` (NumPy/SciPy) or ``gpu`` (needs the ``gpu`` extra)."""
     workers: Annotated[int, Field(ge=1, le=256)] | None = None
     """FFT threads; none = every core this process may use."""
+
+    @property
+    def max_upsample(self) -> int:
+        """The largest ``upsample`` this config can run with: the factor, or
+        :data:`UPSAMPLE_AUTO_MAX` for ``auto`` (for checks made before the data are read)."""
+        if isinstance(self.upsample, Upsample):
+            if self.upsample is Upsample.AUTO:
+                return UPSAMPLE_AUTO_MAX
+            raise ValueError(f"engine.upsample: unknown choice {self.upsample!r}")
+        return int(self.upsample)
 
 
 class Stage2Remainder(StrEnum):
@@ -491,7 +539,8 @@ class Geometry(_Strict):
     """Derived sampling of a config applied to a detector of ``detector_px`` pixels.
 
     ``window_px`` (probe window and model diffraction window) is ``engine.upsample ×
-    detector_px``; ``pixel_size_A`` is the object pixel, ``1 / (window_px Δk)``.
+    detector_px`` (for ``auto``, which the data decide, the detector's own grid); ``pixel_size_A``
+    is the object pixel, ``1 / (window_px Δk)``.
     """
 
     window_px: int
@@ -518,8 +567,9 @@ def check_geometry(
     ky, kx = detector_shape
     if ky != kx:
         raise ConfigError(
-            f"data: the detector window is {ky}×{kx}; a square window is needed "
-            "(set data.detector_crop_px)"
+            f"data.detector_crop_px: the detector window is {ky}×{kx}; a square window is "
+            "needed (set data.detector_crop_px)",
+            field="data.detector_crop_px",
         )
     exp = config.experiment
     pixel_invA = exp.pixel_invA * config.data.detector_bin
@@ -527,12 +577,16 @@ def check_geometry(
     if radius_px >= ky / 2:
         raise ConfigError(
             f"experiment.semiangle_mrad: the bright-field disc (radius {radius_px:.1f} px) does "
-            f"not fit the {ky}-pixel detector; check the semi-angle and detector pixel size"
+            f"not fit the {ky}-pixel detector; check the semi-angle and detector pixel size",
+            field="experiment.semiangle_mrad",
         )
     if radius_px < 2:
+        sampling = "mrad" if exp.detector_pixel_mrad is not None else "invA"
         raise ConfigError(
-            f"experiment.detector_pixel_mrad: the bright-field disc is only {radius_px:.2f} px "
-            "in radius; check the detector pixel size (or reduce data.detector_bin)"
+            f"experiment.detector_pixel_{sampling}: the bright-field disc is only "
+            f"{radius_px:.2f} px "
+            "in radius; check the detector pixel size (or reduce data.detector_bin)",
+            field=f"experiment.detector_pixel_{sampling}",
         )
     dx = real_space_pixel_A(ky, pixel_invA)
     lam = exp.wavelength_A
@@ -543,11 +597,14 @@ def check_geometry(
     if 2 * probe_radius > 0.9 * window_A:
         raise ConfigError(
             f"experiment.defocus_A: the probe (diameter ≈ {2 * probe_radius:.1f} Å) does not fit "
-            f"its {window_A:.1f} Å window; reduce the defocus or use a finer detector sampling"
+            f"its {window_A:.1f} Å window; reduce the defocus or use a finer detector sampling",
+            field="experiment.defocus_A",
         )
     if scan_shape is not None and max(scan_shape) > 1:
         _check_overlap(exp.scan_step_A, probe_radius, window_A)
-    upsample = config.engine.upsample
+    # The checks above hold for every factor (the window in Å does not depend on it); ``auto``
+    # is reported on the detector's grid until the data choose (the memory check assumes 2).
+    upsample = 1 if isinstance(config.engine.upsample, Upsample) else config.engine.upsample
     return Geometry(
         window_px=ky * upsample,
         detector_px=ky,
@@ -568,5 +625,6 @@ def _check_overlap(step_A: float, probe_radius_A: float, window_A: float) -> Non
             "positions illuminate disjoint areas, and ptychography needs overlapping "
             f"illumination; check the step and its unit (Å): it must be below {diameter:.2f} Å "
             f"(about {diameter / 2:.2f} Å or less for a well-determined reconstruction), or "
-            "the defocus (experiment.defocus_A) that sets the probe's size"
+            "the defocus (experiment.defocus_A) that sets the probe's size",
+            field="experiment.scan_step_A",
         )

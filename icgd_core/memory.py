@@ -11,7 +11,8 @@ The estimate is an upper bound of the arrays that are alive at the same time, in
   calibration is enabled, the transposed copy it may make;
 - **object**: complex ``(H, W)`` over the field of view, i.e. the scan's extent plus one
   probe window, the engine's halo and its margin (``8 px + 10 %`` of the extent), on the
-  reconstruction grid (``engine.upsample`` included), times :data:`OBJECT_COPIES`
+  reconstruction grid (``engine.upsample`` included; for ``auto`` the finest grid it may
+  choose, :data:`~icgd_core.config.UPSAMPLE_AUTO_MAX`), times :data:`OBJECT_COPIES`
   (engine state, deformed object, checkpoint snapshot, the constraints' double-precision FFT,
   the results);
 - **engine**: the probe (``(u K)²`` complex, :data:`PROBE_COPIES` of it) and the batch work
@@ -23,7 +24,7 @@ import math
 import os
 from dataclasses import dataclass
 
-from icgd_core.config import ConfigError, Precision, ReconstructionConfig
+from icgd_core.config import ConfigError, Precision, ReconstructionConfig, Upsample
 from icgd_core.physics import real_space_pixel_A
 
 __all__ = [
@@ -108,7 +109,7 @@ def estimate_job_memory(
     double = config.engine.precision is Precision.DOUBLE
     real_item = 8 if double else 4
     complex_item = 2 * real_item
-    upsample = int(config.engine.upsample)
+    upsample = config.engine.max_upsample  # auto: the worst case, decided only on the data
     detector = max(ky, kx)
     window = detector * upsample
     pixel_invA = config.experiment.pixel_invA * config.data.detector_bin
@@ -173,17 +174,35 @@ def check_job_memory(
     """The estimate, or :class:`ConfigError` naming the field to change when it exceeds
     ``limit_bytes``: ``experiment.scan_step_A`` (or ``engine.upsample``) when the object over
     the field of view dominates, ``data.detector_bin`` when the patterns do, ``engine.upsample``
-    (or ``data.detector_bin``) when the probe window's buffers do."""
+    (or ``data.detector_bin``) when the probe window's buffers do. ``engine.upsample = auto``
+    is estimated at the finest grid it may choose; when only the detector's grid fits, the
+    error names ``engine.upsample``, else the field that the detector's grid needs changed."""
     est = estimate_job_memory(config, scan_shape, pattern_shape, load_bytes=load_bytes)
     if est.total <= limit_bytes:
         return est
+    if isinstance(config.engine.upsample, Upsample):  # auto: would the detector's grid fit?
+        coarse = config.model_copy(
+            update={"engine": config.engine.model_copy(update={"upsample": 1})}
+        )
+        fine = est
+        est = estimate_job_memory(coarse, scan_shape, pattern_shape, load_bytes=load_bytes)
+        if est.total <= limit_bytes:
+            raise ConfigError(
+                f"engine.upsample: the job needs about {_gib(fine.total)} of memory if "
+                f"engine.upsample = auto chooses {config.engine.max_upsample} but a job may use "
+                f"at most {_gib(limit_bytes)} here: set engine.upsample = 1 "
+                f"({_gib(est.total)})",
+                field="engine.upsample",
+            )
+        config = coarse  # it does not fit on any grid: name what else to change
     ny, nx = scan_shape
     need = (
         f"the job needs about {_gib(est.total)} of memory (patterns {_gib(est.patterns)}, "
         f"object {_gib(est.object)}, probe and buffers {_gib(est.engine)}) but a job may use at "
         f"most {_gib(limit_bytes)} here"
     )
-    upsample = config.engine.upsample
+    upsample = config.engine.max_upsample
+    lower = f"lower engine.upsample (now {upsample})"
     largest = max(
         ("patterns", est.patterns),
         ("object", est.object),
@@ -199,20 +218,24 @@ def check_job_memory(
         )
         if upsample > 1:
             raise ConfigError(
-                f"engine.upsample: {need}; {view}: lower engine.upsample (now {upsample})"
+                f"engine.upsample: {need}; {view}: {lower}",
+                field="engine.upsample",
             )
         raise ConfigError(
             f"experiment.scan_step_A: {need}; {view}: check the scan step (in Å) and the scan "
-            "shape, or reconstruct a smaller part of the scan"
+            "shape, or reconstruct a smaller part of the scan",
+            field="experiment.scan_step_A",
         )
     if largest == "engine" and upsample > 1:
         raise ConfigError(
             f"engine.upsample: {need}; the {upsample}× finer grid makes each probe window "
-            f"{upsample * max(pattern_shape)} px: lower engine.upsample"
+            f"{upsample * max(pattern_shape)} px: {lower}",
+            field="engine.upsample",
         )
     raise ConfigError(
         f"data.detector_bin: {need}; {ny * nx} patterns of {pattern_shape[0]}×{pattern_shape[1]} "
-        "pixels: bin the detector (data.detector_bin) or crop it (data.detector_crop_px)"
+        "pixels: bin the detector (data.detector_bin) or crop it (data.detector_crop_px)",
+        field="data.detector_bin",
     )
 
 

@@ -4,9 +4,10 @@ Layout: ``object`` (complex64, chunked), ``probe``, ``positions/{nominal, calibr
 ``positions/history/<stage>``, ``shifts/{affine, line, lpf, hpf, unconstrained}``,
 ``metrics/{error, position_update_rms}``, optional ``analysis/<name>`` (the precision
 analysis: ``positions_A``, ``species``, ``displacements_A``, ...); attributes hold the config,
-the dataset sha256, the software version, timings, the calibration, the LPF cut-off and (from
-the worker) the ``precision`` summary. The group is written into a
-temporary sibling directory and renamed into place, so a reader never sees half a result.
+the dataset sha256, the software version, timings, the calibration, the ``upsample`` decision
+(factor, rule and evidence), the LPF cut-off and (from the worker) the ``precision`` summary.
+The group is written into a temporary sibling directory and renamed into place, so a reader
+never sees half a result.
 """
 
 import json
@@ -107,6 +108,7 @@ def write_results(
             "pixel_size_A": result.pixel_size_A,
             "object_origin_A": list(map(float, result.object_origin_A)),
             "calibration": result.calibration,
+            "upsample": result.upsample,
         }
         root_attrs.update(attrs or {})
         group.attrs.update(root_attrs)

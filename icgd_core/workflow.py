@@ -1,6 +1,8 @@
 """The iCGD workflow (paper Fig. 7): calibration, then four stages of ePIE with position updates.
 
-Stage 0: geometric calibration (optional). Stage 1, iterations ``[0, A)``: ePIE, positions fixed.
+First ``engine.upsample = auto`` is resolved on the patterns (:mod:`icgd_core.engine.upsampling`;
+the decision goes to the results and the first progress report). Stage 0: geometric calibration
+(optional). Stage 1, iterations ``[0, A)``: ePIE, positions fixed.
 Stage 2, ``[A, B)``: ePIE + GD shifts, constrained by the affine, line and LPF constraints, the
 object deformed by the affine + LPF part; the unclaimed rest moves positions as plain GD unless
 ``positions.stage2_remainder`` is ``discard``. Stage 3, ``[B, C)``: ePIE + plain GD; at C the HPF
@@ -22,21 +24,13 @@ from typing import Any
 
 import numpy as np
 
-from icgd_core.calibration import (
-    CalibrationUndetermined,
-    apply_to_patterns,
-    apply_to_positions,
-    calibrate,
-)
 from icgd_core.checkpoint import Checkpoint
 from icgd_core.config import (
-    ConfigError,
     LowFrequencySource,
     Mode,
     NoiseModel,
     ReconstructionConfig,
     Stage2Remainder,
-    check_geometry,
 )
 from icgd_core.constraints import (
     affine_component,
@@ -50,8 +44,21 @@ from icgd_core.constraints import (
     line_component,
     lpf_component,
 )
-from icgd_core.engine import EpiePlan, ensure_margin, epie_iteration, initial_state
+from icgd_core.engine import (
+    EpiePlan,
+    UpsampleDecision,
+    ensure_margin,
+    epie_iteration,
+)
 from icgd_core.io import Dataset
+from icgd_core.workflow_start import (
+    check_counts,
+    decide_upsample,
+    initial_checkpoint,
+    rms_A,
+    stage_plan,
+    total_iterations,
+)
 from icgd_core.workflow_types import (
     ProgressReport,
     ReconstructionResult,
@@ -69,25 +76,7 @@ __all__ = [
     "stage_plan",
 ]
 
-_SHIFT_CLASSES = ("affine", "line", "lpf", "hpf", "unconstrained")
 _MARGIN_PX = 2  # object pixels kept free beyond every window, so moving positions stay inside
-
-
-def stage_plan(config: ReconstructionConfig) -> tuple[tuple[Stage, int, int], ...]:
-    """The iterative stages as ``(stage, first, end)`` global iteration ranges, empty ones out.
-
-    In ``icgd`` mode with the HPF constraint disabled, stage 3 has nothing to feed and is
-    skipped: stage 4 follows B directly.
-    """
-    s = config.schedule
-    c = s.B if (config.mode is Mode.ICGD and not config.hpf.enabled) else s.C
-    ranges = (
-        (Stage.STAGE1, 0, s.A),
-        (Stage.STAGE2, s.A, s.B),
-        (Stage.STAGE3, s.B, c),
-        (Stage.STAGE4, c, c + s.final),
-    )
-    return tuple(r for r in ranges if r[2] > r[1])
 
 
 def _stage_at(plan, iteration: int) -> tuple[Stage, int, int]:
@@ -97,80 +86,13 @@ def _stage_at(plan, iteration: int) -> tuple[Stage, int, int]:
     raise ValueError(f"iteration {iteration} is outside the schedule")
 
 
-def _rms(update_A: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(np.sum(update_A**2, axis=1)))) if update_A.size else 0.0
-
-
-def _initial_checkpoint(
-    dataset: Dataset, config: ReconstructionConfig, callback, patterns: np.ndarray
-) -> tuple[Checkpoint, np.ndarray]:
-    """Stage 0 and the initial engine state, as a checkpoint at iteration 0."""
-    started = time.perf_counter()
-    geometry = check_geometry(config, patterns.shape[-2:])
-    nominal = np.asarray(dataset.positions_nominal_A, dtype=np.float64)
-    calibrated = nominal
-    calibration: dict[str, Any] | None = None
-    transposed = False
-    if config.calibration.enabled:
-        try:
-            result = calibrate(
-                patterns,
-                dataset.scan_shape,
-                nominal,
-                config.experiment.scan_step_A,
-                config.experiment.pixel_invA * config.data.detector_bin,
-                config.calibration,
-                experiment=config.experiment,
-                # Its own stream, so the engine's (seeded below) is the same with or without.
-                rng=np.random.default_rng((config.seed, 1)),
-            )
-        except CalibrationUndetermined as exc:  # the data cannot say: keep the nominal raster
-            calibration = {"applied": False, "reason": f"declined, nominal raster kept: {exc}"}
-        else:
-            calibration = result.as_dict()
-            if result.applied:  # else the nominal raster and the patterns as they are
-                calibrated = apply_to_positions(nominal, nominal.mean(axis=0), result)
-                patterns = apply_to_patterns(patterns, result)
-                transposed = bool(result.transpose_detected)
-        if callback is not None:
-            callback(
-                ProgressReport(Stage.CALIBRATION, 1, 1, 0, _total(config), float("nan"),
-                               _rms(calibrated - nominal))
-            )
-    state = initial_state(
-        patterns, calibrated, geometry.pixel_size_A, config.experiment, config.data,
-        upsample=config.engine.upsample,
-    )
-    rng = np.random.default_rng(config.seed)
-    checkpoint = Checkpoint(
-        config_json=config.model_dump_json(),
-        next_iteration=0,
-        object=state.object,
-        probe=state.probe,
-        positions_A=state.positions_A,
-        object_origin_A=np.asarray(state.object_origin_A, dtype=np.float64),
-        pixel_size_A=float(state.pixel_size_A),
-        positions_nominal_A=nominal,
-        positions_calibrated_A=calibrated,
-        patterns_transposed=transposed,
-        rng_state=rng.bit_generator.state,
-        calibration=calibration,
-        shifts={name: np.zeros_like(nominal) for name in _SHIFT_CLASSES},
-        timings_s={"calibration": time.perf_counter() - started},
-    )
-    return checkpoint, patterns
-
-
-def _total(config: ReconstructionConfig) -> int:
-    return stage_plan(config)[-1][2] if stage_plan(config) else 0
-
-
 class _Run:
     """Mutable state of one run between checkpoints (private to :func:`reconstruct`)."""
 
     def __init__(self, checkpoint: Checkpoint, config: ReconstructionConfig, plan: EpiePlan,
-                 scan_shape: tuple[int, int]):
+                 scan_shape: tuple[int, int], upsample: UpsampleDecision):
         self.config = config
+        self.upsample = upsample
         self.plan = plan
         self.scan_shape = scan_shape
         self.checkpoint = checkpoint
@@ -370,7 +292,7 @@ class _Run:
             )
         update = update + restart_update
         self.error.append(float(result.error))
-        self.update_rms.append(_rms(update))
+        self.update_rms.append(rms_A(update))
         self.iteration += 1
         return self.update_rms[-1]
 
@@ -414,23 +336,7 @@ class _Run:
             stage=stage,
             iteration=self.iteration,
             timings_s=dict(self.timings),
-        )
-
-
-def _check_counts(patterns: np.ndarray, config: ReconstructionConfig, model: NoiseModel) -> None:
-    """Refuse to refine positions from counted patterns too dark to say where they are
-    (``positions.min_counts_per_position``): the updates would fit the noise."""
-    floor = config.positions.min_counts_per_position
-    if config.mode is Mode.NONE or floor == 0 or model is not NoiseModel.POISSON:
-        return  # intensities of uncounted data have no absolute scale to compare
-    mean = float(patterns.sum(axis=(-2, -1), dtype=np.float64).mean())
-    if mean < floor:
-        raise ConfigError(
-            f"mode: the patterns hold {mean:.0f} electrons on average, fewer than the "
-            f"{floor:g} (positions.min_counts_per_position) at which refined positions get "
-            "closer to the truth than the nominal raster; at this dose the position updates "
-            "fit the noise. Reconstruct with mode = none (positions fixed), or set "
-            "positions.min_counts_per_position = 0 to refine them anyway"
+            upsample=self.upsample.as_dict(),
         )
 
 
@@ -452,19 +358,32 @@ def reconstruct(
     uninterrupted run.
     """
     patterns = dataset.patterns
+    # On resume the same patterns give the same decision (no state behind it).
+    decision, resolved = decide_upsample(patterns, config)
+    message = decision.message() if decision.chosen else None
     if resume_from is None:
-        checkpoint, patterns = _initial_checkpoint(dataset, config, callback, patterns)
+        checkpoint, patterns = initial_checkpoint(
+            dataset, resolved, callback, patterns, message, config_json=config.model_dump_json()
+        )
+        if config.calibration.enabled:
+            message = None  # the calibration's report carried it
     else:
         if resume_from.config_json != config.model_dump_json():
             raise ValueError("the checkpoint was written by a run with a different config")
         checkpoint = resume_from
         if checkpoint.patterns_transposed:
             patterns = np.swapaxes(patterns, -1, -2)
-    plan = EpiePlan(patterns, config.engine)
-    _check_counts(patterns, config, plan.noise_model)
-    run = _Run(checkpoint, config, plan, tuple(dataset.scan_shape))
+        window = patterns.shape[-1] * decision.factor
+        if np.shape(checkpoint.probe) != (window, window):
+            raise ValueError(
+                f"the checkpoint's {np.shape(checkpoint.probe)} probe does not match the "
+                f"{window}-px window of engine.upsample = {decision.factor} on these patterns"
+            )
+    plan = EpiePlan(patterns, resolved.engine)
+    check_counts(patterns, config, plan.noise_model)
+    run = _Run(checkpoint, config, plan, tuple(dataset.scan_shape), decision)
     stages = stage_plan(config)
-    total = _total(config)
+    total = total_iterations(config)
     stage_name = Stage.STAGE1.value
     try:
         while run.iteration < total:
@@ -480,8 +399,9 @@ def reconstruct(
             if callback is not None:
                 callback(
                     ProgressReport(stage, run.iteration - first, end - first, run.iteration - 1,
-                                   total, run.error[-1], update_rms)
+                                   total, run.error[-1], update_rms, message=message)
                 )
+                message = None  # the decision is reported once, with the first report
             if on_checkpoint is not None and checkpoint_every and (
                 run.iteration % checkpoint_every == 0 and run.iteration < total
             ):

@@ -6,6 +6,7 @@ from .gradient import gd_step, gradient_terms
 from .grid import HALO_PX, ObjectGrid, Windows, check_inside, object_grid, windows
 from .metrics import fourier_error, phase_correlation, remove_plane, scan_mask
 from .state import EngineState, ensure_margin, initial_object, initial_state
+from .upsampling import UpsampleDecision, beyond_edge_counts, choose_upsample
 
 __all__ = [
     "HALO_PX",
@@ -13,8 +14,11 @@ __all__ = [
     "EpiePlan",
     "IterationResult",
     "ObjectGrid",
+    "UpsampleDecision",
     "Windows",
+    "beyond_edge_counts",
     "check_inside",
+    "choose_upsample",
     "ensure_margin",
     "epie_iteration",
     "fourier_error",

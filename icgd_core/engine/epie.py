@@ -41,9 +41,11 @@ from icgd_core.config import (
     NoiseModel,
     PositionsConfig,
     Precision,
+    Upsample,
 )
 from icgd_core.fft import default_workers
 
+from ._workspace import Workspace
 from .batches import make_batches, windows_disjoint
 from .gradient import gd_step, gradient_terms
 from .grid import HALO_PX, check_inside, windows
@@ -60,6 +62,18 @@ _CHUNK_PATTERNS = 256
 
 _THREADED_FFT_ELEMENTS = 1 << 18
 """Batched FFTs smaller than this (B·K² elements) run on one thread: faster on small ones."""
+
+
+def _plan_upsample(config: EngineConfig) -> int:
+    """The plan's factor: ``engine.upsample``, with ``auto`` as 1. ``auto`` is decided on the
+    data by the workflow (:func:`.upsampling.choose_upsample`), which then builds the plan with
+    the chosen integer; a plan built directly from an ``auto`` config runs the detector's grid,
+    as the states of :func:`.state.initial_state`'s default do."""
+    if isinstance(config.upsample, Upsample):
+        if config.upsample is Upsample.AUTO:
+            return 1
+        raise ConfigError(f"engine.upsample: unknown choice {config.upsample!r}")
+    return int(config.upsample)
 
 
 def _resolve_noise_model(model: NoiseModel, counted: bool) -> NoiseModel:
@@ -156,7 +170,7 @@ class EpiePlan:
         self.alpha = float(config.alpha)
         self.beta = float(config.beta)
         self.workers = int(config.workers) if config.workers is not None else default_workers()
-        self.upsample = int(config.upsample)
+        self.upsample = _plan_upsample(config)
         detector = patterns.shape[1]
         k = detector * self.upsample
         # Index of each detector frequency (in the amplitudes' FFT order) in the model window.
@@ -166,7 +180,7 @@ class EpiePlan:
         self.max_batch = max(1, _BUFFER_ELEMENTS // (k * k))
         if config.batch_size is not None:
             self.max_batch = min(self.max_batch, int(config.batch_size))
-        self._workspace: _Workspace | None = None
+        self._workspace: Workspace | None = None
 
     @property
     def detector_px(self) -> int:
@@ -198,56 +212,12 @@ class EpiePlan:
             pixel_size_A=source.pixel_size_A,
         )
 
-    def _workspace_for(self, capacity: int) -> "_Workspace":
+    def _workspace_for(self, capacity: int) -> "Workspace":
         if self._workspace is None or self._workspace.capacity < capacity:
-            self._workspace = _Workspace(
+            self._workspace = Workspace(
                 capacity, self.window_px, self.detector_px, self.complex_dtype, self.real_dtype
             )
         return self._workspace
-
-
-class _Workspace:
-    """Preallocated work arrays for batches of up to ``capacity`` windows, and fixed views of
-    them for one-position batches.
-
-    ``modulus`` and ``residual`` hold the detector's ``detector × detector`` frequencies. When
-    the window is larger (upsampling), ``factor`` is the window-sized modulus factor, zero
-    outside the detector (only its detector pixels are ever written), and ``window_real`` a
-    window-sized real buffer; otherwise both are ``residual`` and ``modulus``.
-    """
-
-    def __init__(self, capacity: int, k: int, detector: int, complex_dtype, real_dtype):
-        kh = k + 2 * HALO_PX
-        shape = (capacity, k, k)
-        self.capacity = capacity
-        self.halo = np.empty((capacity, kh, kh), complex_dtype)
-        self.probe = np.empty(shape, complex_dtype)
-        self.wave = np.empty(shape, complex_dtype)
-        self.aux = np.empty(shape, complex_dtype)
-        self.difference = np.empty((capacity, 2, k, kh), complex_dtype)
-        self.gradient = np.empty((capacity, 2, k, k), complex_dtype)
-        self.modulus = np.empty((capacity, detector, detector), real_dtype)
-        self.residual = np.empty((capacity, detector, detector), real_dtype)
-        if detector == k:
-            self.factor, self.window_real = self.residual, self.modulus
-        else:
-            self.factor = np.zeros(shape, real_dtype)
-            self.window_real = np.empty(shape, real_dtype)
-        # Central differences on the flattened halo: rows 1..K of the halo, all columns, are
-        # one contiguous run, so each difference is a contiguous subtraction whose columns
-        # 1..K are the window's (see gradient.py).
-        self.halo1 = self.halo[0]
-        self.patch1 = self.halo1[HALO_PX:-HALO_PX, HALO_PX:-HALO_PX]
-        flat = self.halo1.reshape(-1)
-        run = k * kh
-        self.differences1 = tuple(
-            (flat[kh + step : kh + step + run], flat[kh - step : kh - step + run],
-             self.difference[0, axis].reshape(-1))
-            for axis, step in enumerate((kh, 1))
-        )
-        self.difference1 = self.difference[0][:, :, HALO_PX:-HALO_PX]
-        self.gradient1 = self.gradient[0]
-        self.gradient1_rows = self.gradient[0].reshape(2, k * k).view(real_dtype)
 
 
 def _fft_inplace(a: np.ndarray, *, forward: bool, workers: int) -> None:

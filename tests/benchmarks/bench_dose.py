@@ -2,7 +2,7 @@
 bound of the scan positions, at several doses and defoci (issue #11).
 
     python tests/benchmarks/bench_dose.py [--A 10 --B 60 --C 80 --final 10] [--quick]
-        [--only NAME[,NAME...]] [--truth-iterations 60]
+        [--only NAME[,NAME...]] [--truth-iterations 60] [--upsample auto|1|2]
 
 Rows: the shared multislice mixture (``shared_df0`` noise-free, ``shared_df0_dose1e6``,
 ``_dose1e5``, ``_dose1e4``; ``shared_df150`` noise-free at 150 Å defocus) and the simulator's
@@ -10,7 +10,9 @@ mixture of sharp columns (σ 0.15 Å, exit waves twice as fine as the detector) 
 and at 0, 100 and 200 Å defocus (``sim_df<defocus>[_dose<dose>]``). ``--quick``: simulator rows
 only, a 16 × 16 scan and a tiny schedule. Every run uses the default config (calibration on),
 only the experiment (from the file's attributes or ``Simulation.to_config``) and the schedule
-set.
+set (``--upsample`` fixes ``engine.upsample`` instead of its default ``auto``, for comparison).
+A mode the dose premise refuses (``positions.min_counts_per_position``) is shown as
+``refused``.
 
 The bound (:mod:`icgd_core.analysis.fisher`) is that of positions estimated with the object and
 probe known, at the true positions: for simulator rows the simulator's own specimen
@@ -24,7 +26,8 @@ Columns: nominal and per-mode residual RMS position error (after removing the me
 translation, Å), the bound on it ``sqrt(mean trace F⁻¹)`` (Å) and on the scan rotation (°) and
 isotropic scale (%), residual ÷ bound for ``gd`` and ``icgd``, the calibration's decision (its
 rotation and scale error against the least-squares affine of the true positions when applied)
-and the RMS error of the calibrated start positions, seconds. The last line is
+and the RMS error of the calibrated start positions, seconds, and the ``engine.upsample``
+factor the runs used (``a1``/``a2``: chosen by ``auto``). The last line is
 ``worst_default_residual_A_at_1e5=<largest icgd residual at 1e5 e/Å²>
 icgd_over_gd_at_1e5=<largest icgd/gd ratio there> calibration_never_worse=<yes: no calibrated
 start is farther from the truth than the nominal raster>``.
@@ -44,14 +47,16 @@ from icgd_core.analysis import expected_counts, scan_bound
 from icgd_core.calibration.decompose import fit_affine_parameters
 from icgd_core.config import (
     CalibrationConfig,
+    ConfigError,
     DataConfig,
     ExperimentConfig,
     ReconstructionConfig,
     ScheduleConfig,
 )
-from icgd_core.io import dataset_from_simulation, load_dataset
+from icgd_core.io import load_dataset
 from icgd_core.physics import Aberrations, make_probe
 from icgd_core.simulate import CrystalParams, ErrorCase, SimulationParams, simulate, transmission
+from icgd_core.simulate.writer import dataset_from_simulation
 from icgd_core.workflow import reconstruct
 
 DOSES = (None, 1e6, 1e5, 1e4)
@@ -143,7 +148,8 @@ def _shared_truth(defocus_A: float, iterations: int, cache: dict) -> dict:
         result = reconstruct(at_truth, config)
         cache[defocus_A] = {
             "object": result.object, "probe": result.probe, "origin_A": result.object_origin_A,
-            "pixel_A": result.pixel_size_A, "detector_px": None,
+            # an upsampled reconstruction (auto) measures only the detector's frequencies
+            "pixel_A": result.pixel_size_A, "detector_px": int(dataset.patterns.shape[-1]),
             "source": f"noise-free reconstruction of {path.name} at the true positions "
                       f"({iterations} it., error {result.error[-1]:.2e})"}
     return cache[defocus_A]
@@ -157,7 +163,7 @@ def _shared_row(path, dose, schedule, iterations, cache):
     if dose is not None:
         ref = _shared_truth(experiment.defocus_A, iterations, cache)
         model = expected_counts(ref["object"], ref["probe"], dataset.positions_true_A,
-                                ref["origin_A"], ref["pixel_A"])
+                                ref["origin_A"], ref["pixel_A"], detector_px=ref["detector_px"])
         # Counted file: the measured pattern sums give the counts per unit |Ψ|².
         scale = float(np.mean(np.sum(dataset.patterns, axis=(1, 2), dtype=np.float64))
                       / np.mean(np.sum(model, axis=(1, 2))))
@@ -207,6 +213,8 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true",
                         help="simulator rows only, 16 × 16 scan, tiny schedule (3/13/18/3)")
     parser.add_argument("--only", default=None, help="comma-separated row names")
+    parser.add_argument("--upsample", default="auto",
+                        help="engine.upsample of every run (default: the config's auto)")
     parser.add_argument("--truth-iterations", type=int, default=60,
                         help="iterations of the noise-free reconstructions at the true "
                              "positions that stand in for the shared files' truth")
@@ -232,10 +240,11 @@ def main(argv=None) -> int:
     header = (f"{'dataset':<20} {'dose':>6} {'df_A':>5} {'nominal':>7} "
               + " ".join(f"{m:>7}" for m in MODES)
               + f" {'crb_A':>7} {'rot_deg':>7} {'scl_%':>6} {'gd/crb':>6} {'icgd/crb':>8}"
-              + f" {'cal_start':>9} {'seconds':>7}  calibration")
+              + f" {'cal_start':>9} {'seconds':>7} {'up':>3}  calibration")
     print(header)
     sources: dict[str, str] = {}
     reasons: list[str] = []
+    refusals: list[str] = []
     at_1e5: list[tuple[float, float]] = []
     never_worse = True
     for name, dose, defocus, build in rows:
@@ -244,12 +253,20 @@ def main(argv=None) -> int:
         true = dataset.positions_true_A
         nominal = rms_error_A(dataset.positions_nominal_A, true)
         residual, records = {}, {}
+        engine = {**config.engine.model_dump(), "upsample": args.upsample}
         for mode in MODES:
-            result = reconstruct(dataset, ReconstructionConfig.model_validate(
-                {**config.model_dump(), "mode": mode}))
+            try:
+                result = reconstruct(dataset, ReconstructionConfig.model_validate(
+                    {**config.model_dump(), "mode": mode, "engine": engine}))
+            except ConfigError as refused:  # the dose premise: positions are not refined
+                residual[mode] = math.nan
+                refusals.append(f"{name} {mode}: {str(refused)[:100]}...")
+                continue
             residual[mode] = rms_error_A(result.positions_final_A, true)
             records[mode] = result
-        icgd = records["icgd"]
+        icgd = records.get("icgd", records["none"])
+        chosen = icgd.upsample or {}
+        factor = f"{'a' if chosen.get('rule') == 'auto' else ''}{chosen.get('factor', '?')}"
         cal_start = rms_error_A(icgd.positions_calibrated_A, true)
         never_worse &= cal_start <= nominal + 1e-9
         crb = rot = scl = None
@@ -268,16 +285,19 @@ def main(argv=None) -> int:
         ratio = {m: (residual[m] / crb if crb else None) for m in ("gd", "icgd")}
         dose_text = "-" if dose is None else f"{dose:.0e}".replace("e+0", "e")
         print(f"{name:<20} {dose_text:>6} {defocus:5.0f} {nominal:7.4f} "
-              + " ".join(f"{residual[m]:7.4f}" for m in MODES)
+              + " ".join(_fmt(residual[m], 7, 4) if math.isfinite(residual[m])
+                         else f"{'refused':>7}" for m in MODES)
               + f" {_fmt(crb, 7, 4)} {_fmt(rot, 7, 4)} {_fmt(scl, 6, 3)}"
               + f" {_fmt(ratio['gd'], 6, 1)} {_fmt(ratio['icgd'], 8, 1)}"
-              + f" {cal_start:9.4f} {seconds:7.1f}  {calibration}", flush=True)
+              + f" {cal_start:9.4f} {seconds:7.1f} {factor:>3}  {calibration}", flush=True)
         if dose == 1e5:
             at_1e5.append((residual["icgd"], residual["icgd"] / residual["gd"]))
     for name, source in sources.items():
         print(f"bound truth {name}: {source}")
     for reason in reasons:
         print(f"calibration declined {reason}")
+    for refusal in refusals:
+        print(f"refused {refusal}")
     worst = max((r for r, _ in at_1e5), default=math.nan)
     ratio = max((q for _, q in at_1e5), default=math.nan)
     print(f"worst_default_residual_A_at_1e5={worst:.4f} icgd_over_gd_at_1e5={ratio:.3f} "

@@ -26,8 +26,8 @@ import numpy as np
 import pytest
 
 from icgd_core.config import ReconstructionConfig
-from icgd_core.io import dataset_from_simulation
 from icgd_core.simulate import ErrorCase
+from icgd_core.simulate.writer import dataset_from_simulation
 from icgd_core.workflow import reconstruct
 
 SCHEDULE = {"A": 20, "B": 100, "C": 130, "final": 10}
@@ -87,8 +87,19 @@ def runs(make_simulation):
 SPECIMENS = {"smooth": SMOOTH, "sharp": SHARP}
 
 
-@pytest.mark.parametrize("specimen", SPECIMENS.values(), ids=SPECIMENS.keys())
-@pytest.mark.parametrize("case", CASES, ids=[c.value for c in CASES])
+def _group(specimen: Specimen, case: ErrorCase) -> pytest.MarkDecorator:
+    """The tests that read one (specimen, case) run share a worker, so it is computed once."""
+    return pytest.mark.xdist_group(f"accuracy-{specimen.upsample}-{case.value}")
+
+
+@pytest.mark.parametrize(
+    ("specimen", "case"),
+    [
+        pytest.param(specimen, case, marks=_group(specimen, case), id=f"{case.value}-{name}")
+        for name, specimen in SPECIMENS.items()
+        for case in CASES
+    ],
+)
 def test_icgd_recovers_each_error_class(runs, specimen, case):
     r = runs(specimen, case)
     assert r["icgd"] <= max(0.2 * r["nominal"], FLOOR_A), r
@@ -96,7 +107,13 @@ def test_icgd_recovers_each_error_class(runs, specimen, case):
         assert r["nominal"] > 2 * FLOOR_A, f"the {case.value} case has too little error: {r}"
 
 
-@pytest.mark.parametrize("specimen", SPECIMENS.values(), ids=SPECIMENS.keys())
+@pytest.mark.parametrize(
+    "specimen",
+    [
+        pytest.param(specimen, marks=_group(specimen, ErrorCase.NONE), id=name)
+        for name, specimen in SPECIMENS.items()
+    ],
+)
 def test_icgd_keeps_error_free_positions(runs, specimen):
     assert runs(specimen, ErrorCase.NONE)["icgd"] <= FLOOR_A
 
@@ -112,8 +129,13 @@ NO_WORSE_THAN_GD = {
 
 @pytest.mark.parametrize(
     ("specimen", "case"),
-    [(SPECIMENS[name], case) for name, cases in NO_WORSE_THAN_GD.items() for case in cases],
-    ids=[f"{name}-{case.value}" for name, cases in NO_WORSE_THAN_GD.items() for case in cases],
+    [
+        pytest.param(
+            SPECIMENS[name], case, marks=_group(SPECIMENS[name], case), id=f"{name}-{case.value}"
+        )
+        for name, cases in NO_WORSE_THAN_GD.items()
+        for case in cases
+    ],
 )
 def test_icgd_no_worse_than_conventional_gd(runs, specimen, case):
     r = runs(specimen, case)
@@ -125,7 +147,10 @@ def test_icgd_no_worse_than_conventional_gd(runs, specimen, case):
 AFFINE_CASES = [ErrorCase.COMPRESS, ErrorCase.SHEAR, ErrorCase.ROTATION, ErrorCase.MIXTURE]
 
 
-@pytest.mark.parametrize("case", AFFINE_CASES, ids=[c.value for c in AFFINE_CASES])
+@pytest.mark.parametrize(
+    "case",
+    [pytest.param(case, marks=_group(SHARP, case), id=case.value) for case in AFFINE_CASES],
+)
 def test_icgd_beats_conventional_gd_threefold_on_affine_errors(runs, case):
     r = runs(SHARP, case)
     assert r["icgd"] <= r["gd"] / 3, r

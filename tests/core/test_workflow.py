@@ -8,8 +8,8 @@ import zarr
 
 from icgd_core.checkpoint import Checkpoint
 from icgd_core.config import ReconstructionConfig
-from icgd_core.io import dataset_from_simulation
 from icgd_core.results import RESULT_KEYS, write_results
+from icgd_core.simulate.writer import dataset_from_simulation
 from icgd_core.workflow import ReconstructionStopped, Stage, reconstruct, stage_plan
 
 SCHEDULE = {"A": 3, "B": 8, "C": 11, "final": 3}

@@ -1,0 +1,160 @@
+"""Before the first iteration (stage 0 of :mod:`icgd_core.workflow`): the stage plan, the
+``engine.upsample`` decision, the dose premise, the geometric calibration and the initial state.
+"""
+
+import time
+from typing import Any
+
+import numpy as np
+
+from icgd_core.calibration import (
+    CalibrationUndetermined,
+    apply_to_patterns,
+    apply_to_positions,
+    calibrate,
+)
+from icgd_core.checkpoint import Checkpoint
+from icgd_core.config import (
+    ConfigError,
+    Mode,
+    NoiseModel,
+    ReconstructionConfig,
+    check_geometry,
+)
+from icgd_core.engine import UpsampleDecision, choose_upsample, initial_state
+from icgd_core.io import Dataset
+from icgd_core.workflow_types import ProgressReport, Stage
+
+__all__ = [
+    "SHIFT_CLASSES",
+    "check_counts",
+    "decide_upsample",
+    "initial_checkpoint",
+    "rms_A",
+    "stage_plan",
+    "total_iterations",
+]
+
+SHIFT_CLASSES = ("affine", "line", "lpf", "hpf", "unconstrained")
+"""The per-class shift accumulators of a run (results' ``shifts/<name>``)."""
+
+
+def stage_plan(config: ReconstructionConfig) -> tuple[tuple[Stage, int, int], ...]:
+    """The iterative stages as ``(stage, first, end)`` global iteration ranges, empty ones out.
+
+    In ``icgd`` mode with the HPF constraint disabled, stage 3 has nothing to feed and is
+    skipped: stage 4 follows B directly.
+    """
+    s = config.schedule
+    c = s.B if (config.mode is Mode.ICGD and not config.hpf.enabled) else s.C
+    ranges = (
+        (Stage.STAGE1, 0, s.A),
+        (Stage.STAGE2, s.A, s.B),
+        (Stage.STAGE3, s.B, c),
+        (Stage.STAGE4, c, c + s.final),
+    )
+    return tuple(r for r in ranges if r[2] > r[1])
+
+
+def rms_A(update_A: np.ndarray) -> float:
+    """RMS length of a ``(N, 2)`` update, Å."""
+    return float(np.sqrt(np.mean(np.sum(update_A**2, axis=1)))) if update_A.size else 0.0
+
+
+def decide_upsample(
+    patterns: np.ndarray, config: ReconstructionConfig
+) -> tuple[UpsampleDecision, ReconstructionConfig]:
+    """``engine.upsample`` for these patterns (:mod:`icgd_core.engine.upsampling`) and the
+    config with that factor in place of ``auto`` (for the engine; the run keeps ``config``)."""
+    geometry = check_geometry(config, patterns.shape[-2:])
+    decision = choose_upsample(
+        patterns, config.engine.upsample, bright_field_radius_px=geometry.aperture_radius_px
+    )
+    engine = config.engine.model_copy(update={"upsample": decision.factor})
+    return decision, config.model_copy(update={"engine": engine})
+
+
+def initial_checkpoint(
+    dataset: Dataset, config: ReconstructionConfig, callback, patterns: np.ndarray,
+    message: str | None = None, *, config_json: str,
+) -> tuple[Checkpoint, np.ndarray]:
+    """Stage 0 and the initial engine state, as a checkpoint at iteration 0 (and the patterns
+    as calibrated). ``config`` has ``engine.upsample`` resolved (:func:`decide_upsample`);
+    ``config_json`` is the run's own config, as the checkpoint records it. ``message`` rides on
+    the calibration's report."""
+    started = time.perf_counter()
+    geometry = check_geometry(config, patterns.shape[-2:])
+    nominal = np.asarray(dataset.positions_nominal_A, dtype=np.float64)
+    calibrated = nominal
+    calibration: dict[str, Any] | None = None
+    transposed = False
+    if config.calibration.enabled:
+        try:
+            result = calibrate(
+                patterns,
+                dataset.scan_shape,
+                nominal,
+                config.experiment.scan_step_A,
+                config.experiment.pixel_invA * config.data.detector_bin,
+                config.calibration,
+                experiment=config.experiment,
+                # Its own stream, so the engine's (seeded below) is the same with or without.
+                rng=np.random.default_rng((config.seed, 1)),
+            )
+        except CalibrationUndetermined as exc:  # the data cannot say: keep the nominal raster
+            calibration = {"applied": False, "reason": f"declined, nominal raster kept: {exc}"}
+        else:
+            calibration = result.as_dict()
+            if result.applied:  # else the nominal raster and the patterns as they are
+                calibrated = apply_to_positions(nominal, nominal.mean(axis=0), result)
+                patterns = apply_to_patterns(patterns, result)
+                transposed = bool(result.transpose_detected)
+        if callback is not None:
+            callback(
+                ProgressReport(Stage.CALIBRATION, 1, 1, 0, total_iterations(config), float("nan"),
+                               rms_A(calibrated - nominal), message=message)
+            )
+    state = initial_state(
+        patterns, calibrated, geometry.pixel_size_A, config.experiment, config.data,
+        upsample=config.engine.upsample,
+    )
+    rng = np.random.default_rng(config.seed)
+    checkpoint = Checkpoint(
+        config_json=config_json,
+        next_iteration=0,
+        object=state.object,
+        probe=state.probe,
+        positions_A=state.positions_A,
+        object_origin_A=np.asarray(state.object_origin_A, dtype=np.float64),
+        pixel_size_A=float(state.pixel_size_A),
+        positions_nominal_A=nominal,
+        positions_calibrated_A=calibrated,
+        patterns_transposed=transposed,
+        rng_state=rng.bit_generator.state,
+        calibration=calibration,
+        shifts={name: np.zeros_like(nominal) for name in SHIFT_CLASSES},
+        timings_s={"calibration": time.perf_counter() - started},
+    )
+    return checkpoint, patterns
+
+
+def total_iterations(config: ReconstructionConfig) -> int:
+    """Iterations of the whole schedule."""
+    return stage_plan(config)[-1][2] if stage_plan(config) else 0
+
+
+def check_counts(patterns: np.ndarray, config: ReconstructionConfig, model: NoiseModel) -> None:
+    """Refuse to refine positions from counted patterns too dark to say where they are
+    (``positions.min_counts_per_position``): the updates would fit the noise."""
+    floor = config.positions.min_counts_per_position
+    if config.mode is Mode.NONE or floor == 0 or model is not NoiseModel.POISSON:
+        return  # intensities of uncounted data have no absolute scale to compare
+    mean = float(patterns.sum(axis=(-2, -1), dtype=np.float64).mean())
+    if mean < floor:
+        raise ConfigError(
+            f"mode: the patterns hold {mean:.0f} electrons on average, fewer than the "
+            f"{floor:g} (positions.min_counts_per_position) at which refined positions get "
+            "closer to the truth than the nominal raster; at this dose the position updates "
+            "fit the noise. Reconstruct with mode = none (positions fixed), or set "
+            "positions.min_counts_per_position = 0 to refine them anyway"
+        )
