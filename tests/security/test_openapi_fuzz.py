@@ -4,12 +4,13 @@ conforms to the document (status codes, content types, response schemas).
 Schemathesis generates requests for every operation from the document the server itself
 publishes (``/openapi.json``), valid and invalid alike, and sends them over real HTTP to a
 real uvicorn on loopback with a real token. Seeded (``derandomize``), bounded in examples so
-that CI stays short; the module's last check asserts that at least ``MIN_REQUESTS`` requests
+that CI stays short; the test asserts that at least ``MIN_REQUESTS`` requests
 were made and that none got a server error.
 """
 
 from __future__ import annotations
 
+import itertools
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,8 +18,9 @@ from pathlib import Path
 import httpx
 import pytest
 import schemathesis
-from hypothesis import HealthCheck, settings
-from schemathesis import checks
+from hypothesis import HealthCheck, given, settings
+from hypothesis.errors import Unsatisfiable
+from schemathesis import GenerationMode, checks
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "service"))
 from _service_testkit import LiveServer, live_server
@@ -52,7 +54,6 @@ def _tus_chunk(ctx, value) -> bytes:
 
 
 schema = schemathesis.openapi.from_dict(_served_schema())
-_tally = {"requests": 0, "server_errors": 0, "operations": set()}
 
 
 @pytest.fixture(scope="module")
@@ -65,37 +66,48 @@ def server(tmp_path_factory) -> Iterator[tuple[LiveServer, str]]:
         assert httpx.get(f"{live.url}/healthz").status_code == 200
 
 
-@schema.parametrize()
-@settings(
-    max_examples=EXAMPLES_PER_OPERATION,
-    derandomize=True,
-    deadline=None,
-    suppress_health_check=list(HealthCheck),
-    database=None,
-)
-def test_no_server_errors_and_answers_conform(case, server):
+def test_no_server_errors_and_answers_conform_on_every_operation(server):
+    """Every operation of the document, fuzzed in one test (so the tally below is this test's
+    own, whatever process or order the suite runs it in)."""
     live, token = server
-    _tally["operations"].add(f"{case.operation.method.upper()} {case.operation.path}")
-    _tally["requests"] += 1
-    response = case.call(base_url=live.url, headers={"Authorization": f"Bearer {token}"})
-    if response.status_code >= 500:
-        _tally["server_errors"] += 1
-    case.validate_response(response, checks=CHECKS)
+    tally = {"requests": 0, "server_errors": 0, "operations": set()}
+    operations = [result.ok() for result in schema.get_all_operations()]
+    # Valid requests for each operation, then invalid ones with a budget of their own, as
+    # schemathesis's own runner does.
+    for operation, mode in itertools.product(operations, GenerationMode):
 
+        @given(case=operation.as_strategy(mode))
+        @settings(
+            max_examples=EXAMPLES_PER_OPERATION,
+            derandomize=True,
+            deadline=None,
+            suppress_health_check=list(HealthCheck),
+            database=None,
+        )
+        def fuzz(case):
+            tally["operations"].add(f"{case.operation.method.upper()} {case.operation.path}")
+            tally["requests"] += 1
+            response = case.call(base_url=live.url, headers={"Authorization": f"Bearer {token}"})
+            if response.status_code >= 500:
+                tally["server_errors"] += 1
+            case.validate_response(response, checks=CHECKS)
 
-def test_fuzzing_covered_every_operation_with_enough_requests(server):
-    operations = {
+        try:
+            fuzz()
+        except Unsatisfiable:
+            if mode is GenerationMode.POSITIVE:
+                raise
+            # the operation has nothing a request could get wrong (no parameters, no body)
+    expected = {
         f"{method.upper()} {path}"
         for path, item in schema.raw_schema["paths"].items()
         for method in item
         if method in {"get", "put", "post", "delete", "patch", "head", "options"}
     }
-    if not _tally["operations"]:
-        pytest.skip("the fuzzing tests were deselected")
     print(
-        f"fuzzed {_tally['requests']} requests over {len(_tally['operations'])} operations, "
-        f"{_tally['server_errors']} server errors"
+        f"fuzzed {tally['requests']} requests over {len(tally['operations'])} operations, "
+        f"{tally['server_errors']} server errors"
     )
-    assert _tally["operations"] == operations
-    assert _tally["requests"] >= MIN_REQUESTS
-    assert _tally["server_errors"] == 0
+    assert tally["operations"] == expected
+    assert tally["requests"] >= MIN_REQUESTS
+    assert tally["server_errors"] == 0
