@@ -1,0 +1,107 @@
+"""The ePIE engine (``engine``): device, precision, noise model, upsampling."""
+
+from enum import StrEnum
+from typing import Annotated
+
+from pydantic import Field
+
+from icgd_core.config._base import _Strict
+
+__all__ = [
+    "UPSAMPLE_AUTO_MAX",
+    "UPSAMPLE_AUTO_THRESHOLD",
+    "Device",
+    "EngineConfig",
+    "NoiseModel",
+    "Precision",
+    "Upsample",
+]
+
+
+class Device(StrEnum):
+    """Where the engine runs."""
+
+    CPU = "cpu"
+    GPU = "gpu"
+
+
+class Precision(StrEnum):
+    """Floating-point precision of the bulk arrays."""
+
+    SINGLE = "complex64"
+    DOUBLE = "complex128"
+
+
+class NoiseModel(StrEnum):
+    """How the modulus constraint weighs the measured intensities."""
+
+    AUTO = "auto"
+    """``poisson`` when every intensity is a whole number (counted data), else ``amplitude``."""
+    AMPLITUDE = "amplitude"
+    """Replace ``|Ψ|`` by ``√I`` (ePIE; Gaussian noise on amplitudes): noise-free or
+    high-count data."""
+    POISSON = "poisson"
+    """Step along the Poisson-likelihood gradient ``Ψ (I − |Ψ|²) / (2|Ψ|² + ε)``: zero mean at
+    the truth for counted data, where ``√I`` of sparse dark-field counts is biased."""
+
+
+class Upsample(StrEnum):
+    """``engine.upsample`` chosen from the data (an integer fixes it instead)."""
+
+    AUTO = "auto"
+    """1 or 2 by the rule of :attr:`EngineConfig.upsample`."""
+
+
+UPSAMPLE_AUTO_MAX = 2
+"""The largest factor ``engine.upsample = auto`` chooses: what geometry and memory checks assume."""
+
+UPSAMPLE_AUTO_THRESHOLD = 5.0
+"""``auto`` upsamples when the counts extrapolated beyond the detector edge are at least this
+many times their Poisson noise: the Rose criterion of a detectable signal (see
+:attr:`EngineConfig.upsample`)."""
+
+
+class EngineConfig(_Strict):
+    """The ePIE engine."""
+
+    alpha: Annotated[float, Field(gt=0, le=2)] = 1.0
+    """ePIE object step size α; (0, 2]."""
+    beta: Annotated[float, Field(ge=0, le=2)] = 0.2
+    """ePIE probe step size β; 0 keeps the probe fixed; [0, 2] (dense scans want ≤ 0.25)."""
+    probe_update_start: Annotated[int, Field(ge=0)] = 1
+    """First iteration at which the probe is updated."""
+    batch_size: Annotated[int, Field(ge=1, le=65536)] | None = None
+    """Largest batch of non-overlapping positions processed at once; none = as large as possible."""
+    precision: Precision = Precision.SINGLE
+    """Precision of object, probe and wave arrays."""
+    noise_model: NoiseModel = NoiseModel.AUTO
+    """``amplitude`` (noise-free or high-count data), ``poisson`` (counted, dose-limited data:
+    removes the scan expansion that sparse dark-field counts drive through ``amplitude``) or
+    ``auto`` (``poisson`` when every intensity is a whole number)."""
+    upsample: Upsample | Annotated[int, Field(ge=1, le=4)] = Upsample.AUTO
+    """Object grid this many times finer than the detector defines (``1 / (K Δk)``); the model's
+    diffraction window grows to ``upsample × K`` and the frequencies beyond the detector are left
+    free. ``auto`` (1 or 2, chosen from the data before stage 1, recorded in the results'
+    ``upsample`` attribute): sharp atomic potentials scatter beyond the detector edge, which a
+    grid of the detector's pitch cannot hold (it biases the positions by 0.05–0.2 Å), while on
+    dose-limited data the free frequencies fit noise. The rule: extrapolate the mean pattern's
+    outer band beyond the edge (exponential fall-off, fitted per ring) to the counts ``S`` per
+    pattern that a 2× window would hold, and upsample when ``S`` is at least
+    :data:`UPSAMPLE_AUTO_THRESHOLD` (the Rose criterion) times its Poisson noise ``√S``;
+    uncounted data are taken as noise-free and upsampled when ``S`` is at least 10⁻⁴ of the
+    pattern. The memory check assumes 2 for ``auto``. An integer fixes it; [1, 4]; costs
+    about ``upsample²`` in time."""
+    device: Device = Device.CPU
+    """``cpu`` (NumPy/SciPy) or ``gpu`` (needs the ``gpu`` extra)."""
+    workers: Annotated[int, Field(ge=1, le=256)] | None = None
+    """FFT threads; none = every core this process may use."""
+
+    @property
+    def max_upsample(self) -> int:
+        """The largest ``upsample`` this config can run with: the factor, or
+        :data:`UPSAMPLE_AUTO_MAX` for ``auto`` (for checks made before the data are read)."""
+        if isinstance(self.upsample, Upsample):
+            if self.upsample is Upsample.AUTO:
+                return UPSAMPLE_AUTO_MAX
+            raise ValueError(f"engine.upsample: unknown choice {self.upsample!r}")
+        return int(self.upsample)

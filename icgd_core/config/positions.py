@@ -1,0 +1,132 @@
+"""The GD position update, the stage schedule and the four constraints."""
+
+from enum import StrEnum
+from typing import Annotated, Self
+
+from pydantic import Field, model_validator
+
+from icgd_core.config._base import _Strict
+
+__all__ = [
+    "AffineConfig",
+    "HPFConfig",
+    "LPFConfig",
+    "LineConfig",
+    "LowFrequencySource",
+    "PositionsConfig",
+    "ScheduleConfig",
+    "Stage2Remainder",
+]
+
+
+class Stage2Remainder(StrEnum):
+    """What stage 2 does with the part of the GD shifts that no constraint claims."""
+
+    DISCARD = "discard"
+    """Positions move by the affine, line and LPF components only (the paper's stage 2)."""
+    APPLY = "apply"
+    """That part (and what a weight below 1 leaves of a fitted class) also moves the positions,
+    as plain GD without deforming the object: scan noise is corrected while the constrained
+    classes converge instead of biasing them, and no class moves slower than plain GD."""
+
+
+class PositionsConfig(_Strict):
+    """The gradient-descent position update (EQ5)."""
+
+    alpha_pos: Annotated[float, Field(gt=0, le=10)] = 1.0
+    """Step size of the GD position update; (0, 10]."""
+    max_step_px: Annotated[float, Field(gt=0, le=10)] | None = 0.5
+    """Clip each raw GD step to this many object pixels per axis; none = no clipping."""
+    stage2_remainder: Stage2Remainder = Stage2Remainder.APPLY
+    """``apply``: the unclaimed (high-frequency) part of the GD shifts moves positions in stage 2
+    too; ``discard``: only the constrained components do (the paper)."""
+    min_counts_per_position: Annotated[float, Field(ge=0, le=1e12)] = 3000.0
+    """On counted data, the fewest electrons per pattern (mean) for which the positions are
+    refined; below it the run is refused with the reason (set ``mode = none``, or 0 here to
+    refine anyway). Measured on MoS2 scans (20×20, default config): at ~900 e/pattern (1e4
+    e/Å² at 0.3 Å steps) GD and iCGD both end farther from the truth than the nominal raster
+    (jitter 0.137 → 0.32 / 0.73 Å; mixture 0.270 → 0.35 / 0.57 Å), at ~9000 they improve it."""
+    noise_prior: bool = True
+    """iCGD on counted data (``poisson`` noise model): move the part of the shifts that no
+    constraint claims (the scan jitter) to its MAP estimate instead of its noisy per-position
+    fit, with the jitter spread and the noise (Cramér–Rao bound from EQ5's Σ|g|²) estimated from
+    the data (:mod:`icgd_core.constraints.noise`). No effect on noise-free data or in ``gd``."""
+
+
+class ScheduleConfig(_Strict):
+    """Iteration boundaries of the four stages (paper Fig. 7): ``0 ≤ A ≤ B ≤ C``."""
+
+    A: Annotated[int, Field(ge=0, le=10**6)] = 50
+    """End of stage 1 (ePIE, positions fixed)."""
+    B: Annotated[int, Field(ge=0, le=10**6)] = 1850
+    """End of stage 2 (constrained GD with object deformation)."""
+    C: Annotated[int, Field(ge=0, le=10**6)] = 2150
+    """End of stage 3 (plain GD whose accumulated shifts feed the HPF constraint)."""
+    final: Annotated[int, Field(ge=0, le=10**6)] = 100
+    """Stage 4 iterations: refine object and probe at the final positions."""
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Self:
+        if self.B < self.A:
+            raise ValueError(f"schedule.B ({self.B}) must be ≥ schedule.A ({self.A})")
+        if self.C < self.B:
+            raise ValueError(f"schedule.C ({self.C}) must be ≥ schedule.B ({self.B})")
+        return self
+
+    @property
+    def total(self) -> int:
+        """Iterations of all four stages."""
+        return self.C + self.final
+
+
+class AffineConfig(_Strict):
+    """Affine constraint (EQ6–EQ7)."""
+
+    enabled: bool = True
+    """Apply the affine constraint in stage 2."""
+    weight: Annotated[float, Field(gt=0, le=50)] = 4.0
+    """W_A: weight of the fitted affine component; (0, 50]."""
+
+
+class LineConfig(_Strict):
+    """Line constraint (EQ9) for flags and skips."""
+
+    enabled: bool = True
+    """Apply the line constraint in stage 2."""
+    weight: Annotated[float, Field(gt=0, le=10)] = 0.5
+    """W_L: weight of the per-row component; (0, 10]."""
+    pieces_every: Annotated[int, Field(ge=1, le=10**6)] = 400
+    """One more piece per row every this many stage-2 iterations (starting at one piece)."""
+    max_pieces: Annotated[int, Field(ge=1, le=4096)] | None = None
+    """Upper bound on the pieces per row; none = up to half the row length."""
+
+
+class LPFConfig(_Strict):
+    """Low-pass-filter constraint for smooth non-uniform distortion."""
+
+    enabled: bool = True
+    """Apply the LPF constraint in stage 2."""
+    k_cut_invA: Annotated[float, Field(gt=0, le=100)] | None = None
+    """Cut-off spatial frequency k_l in 1/Å; none = ``fraction`` × the first Bragg peak."""
+    fraction: Annotated[float, Field(gt=0, lt=1)] = 0.5
+    """k_l as a fraction of the first (nearest significant) Bragg peak of the object; (0, 1)."""
+
+
+class LowFrequencySource(StrEnum):
+    """Where the stage-4 positions take their spatial frequencies below k_l from."""
+
+    STAGE2 = "stage2"
+    """The positions at B (the paper: the LPF stage owns those frequencies)."""
+    STAGE3 = "stage3"
+    """The positions at C: stage 3's plain GD refines them once the jitter is corrected."""
+
+
+class HPFConfig(_Strict):
+    """High-pass-filter constraint for scan noise, applied once at iteration C."""
+
+    enabled: bool = True
+    """Apply the HPF constraint at the end of stage 3 (else stage 3 is skipped)."""
+    low_frequencies: LowFrequencySource = LowFrequencySource.STAGE3
+    """``stage2``: restart from B's low frequencies (paper); ``stage3``: keep stage 3's."""
+    threshold: Annotated[float, Field(gt=1, le=1000)] = 5.0
+    """Power above this multiple of its radial bin's mean marks a Bragg peak; (1, 1000]."""
