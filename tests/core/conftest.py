@@ -83,6 +83,18 @@ def sim_mixture_24_dose(make_simulation):
     return make_simulation(ErrorCase.MIXTURE, scan_shape=(24, 24), detector_px=64, dose=1e5)
 
 
+@pytest.fixture(scope="module")
+def sim(sim_compress_16):
+    """The io tests' simulation: compression errors, 16×16 scan, 48-px detector."""
+    return sim_compress_16
+
+
+@pytest.fixture(scope="module")
+def counts(make_simulation):
+    """Integer-valued patterns (Poisson at 1e5 e/Å²), 16×16 scan, 48-px detector."""
+    return make_simulation(ErrorCase.NONE, dose=1e5)
+
+
 def _load(sim, tmp_path_factory, name):
     path = write_simulation_h5(sim, tmp_path_factory.mktemp("sim") / f"{name}.h5")
     return load_dataset(path, DataConfig(), sim.params.experiment())

@@ -8,10 +8,11 @@ import h5py
 import numpy as np
 import pytest
 import zarr
+from _io_kit import EXPERIMENT, K, detector_layout, frame_stack
 from test_io_formats_merlin import mib_bytes
 
 import icgd_core.io.load as load_module
-from icgd_core.config import DataConfig, DataFormat, ExperimentConfig
+from icgd_core.config import DataConfig, DataFormat
 from icgd_core.io import (
     DatasetError,
     check_values,
@@ -25,30 +26,6 @@ from icgd_core.physics import real_space_pixel_A
 from icgd_core.simulate import ErrorCase, SimulationParams, simulate
 from icgd_core.simulate.writer import dataset_from_simulation, write_simulation_h5
 
-EXPERIMENT = ExperimentConfig(
-    energy_eV=80e3, semiangle_mrad=30.0, detector_pixel_mrad=1.8975, scan_step_A=0.3
-)
-K = 48  # detector of the 16×16 fixtures
-
-
-@pytest.fixture(scope="module")
-def sim(sim_compress_16):
-    return sim_compress_16
-
-
-@pytest.fixture(scope="module")
-def counts(make_simulation):
-    """Integer-valued patterns (Poisson at 1e5 e/Å²), 16×16 scan, 48-px detector."""
-    return make_simulation(ErrorCase.NONE, dose=1e5)
-
-
-def _frames(sim):
-    return np.asarray(sim.patterns).reshape(-1, K, K)
-
-
-def _detector_layout(dataset):
-    return np.fft.fftshift(dataset.patterns, axes=(1, 2))
-
 
 # ---- round trips ------------------------------------------------------------------------------
 def test_hdf5_round_trip_of_a_simulation(sim, tmp_path):
@@ -56,9 +33,9 @@ def test_hdf5_round_trip_of_a_simulation(sim, tmp_path):
     ds = load_dataset(path, DataConfig(), sim.params.experiment())
     assert ds.patterns.shape == (256, K, K)
     assert ds.patterns.dtype == np.float32
-    np.testing.assert_array_equal(_detector_layout(ds), _frames(sim))
+    np.testing.assert_array_equal(detector_layout(ds), frame_stack(sim))
     # ifftshifted once: the zero frequency of the detector's (K//2, K//2) is now at (0, 0)
-    np.testing.assert_array_equal(ds.patterns[:, 0, 0], _frames(sim)[:, K // 2, K // 2])
+    np.testing.assert_array_equal(ds.patterns[:, 0, 0], frame_stack(sim)[:, K // 2, K // 2])
     np.testing.assert_allclose(ds.positions_nominal_A, sim.positions_nominal_A, atol=1e-12)
     np.testing.assert_array_equal(ds.positions_true_A, sim.positions_true_A)
     assert ds.scan_shape == (16, 16)
@@ -95,13 +72,13 @@ def test_npy_round_trip_4d(sim, tmp_path, order):
     info = probe_file(path, DataConfig())
     assert (info.format, info.shape, info.scan_shape) == ("npy", (16, 16, K, K), (16, 16))
     ds = load_dataset(path, DataConfig(), EXPERIMENT)
-    np.testing.assert_array_equal(_detector_layout(ds), _frames(sim))
+    np.testing.assert_array_equal(detector_layout(ds), frame_stack(sim))
     np.testing.assert_allclose(ds.positions_nominal_A, raster_positions((16, 16), 0.3))
     assert ds.positions_true_A is None
 
 
 def test_npy_frame_stack_with_offset_flyback_crop_and_bin(counts, tmp_path):
-    frames = _frames(counts).astype(np.uint16)  # 256 frames, 16 rows of 16
+    frames = frame_stack(counts).astype(np.uint16)  # 256 frames, 16 rows of 16
     # 3 leading trigger frames, and 2 fly-back frames at the end of every row
     rows = frames.reshape(16, 16, K, K)
     flyback = np.concatenate([rows, rows[:, :2]], axis=1).reshape(-1, K, K)
@@ -117,7 +94,7 @@ def test_npy_frame_stack_with_offset_flyback_crop_and_bin(counts, tmp_path):
     ds = load_dataset(path, data, EXPERIMENT)
     cropped = frames[:, K // 2 - 16 : K // 2 + 16, K // 2 - 16 : K // 2 + 16].astype(np.float64)
     binned = cropped.reshape(256, 16, 2, 16, 2).sum(axis=(2, 4))
-    np.testing.assert_array_equal(_detector_layout(ds), binned)
+    np.testing.assert_array_equal(detector_layout(ds), binned)
     assert ds.scan_shape == (16, 16)
     np.testing.assert_allclose(ds.positions_nominal_A, raster_positions((16, 16), 0.3))
     # binning b doubles the detector pixel: dx = 1 / (K_binned · b Δk)
@@ -139,21 +116,21 @@ def test_zarr_group_and_array_round_trip(sim, tmp_path):
         True,
     )
     ds = load_dataset(store, data, EXPERIMENT)
-    np.testing.assert_array_equal(_detector_layout(ds), _frames(sim))
+    np.testing.assert_array_equal(detector_layout(ds), frame_stack(sim))
     np.testing.assert_array_equal(ds.positions_true_A, sim.positions_true_A)
 
     array_store = tmp_path / "array.zarr"
     arr = zarr.create_array(
         store=str(array_store), shape=(256, K, K), chunks=(32, K, K), dtype="float32"
     )
-    arr[...] = _frames(sim)
+    arr[...] = frame_stack(sim)
     ds = load_dataset(array_store, DataConfig(scan_shape=(16, 16)), EXPERIMENT)
-    np.testing.assert_array_equal(_detector_layout(ds), _frames(sim))
+    np.testing.assert_array_equal(detector_layout(ds), frame_stack(sim))
 
 
 @pytest.mark.parametrize(("depth", "pad"), [("U16", b"\x00"), ("U08", b" "), ("U32", b"\x00")])
 def test_mib_round_trip(counts, tmp_path, depth, pad):
-    frames = _frames(counts)
+    frames = frame_stack(counts)
     if depth == "U08":
         frames = np.minimum(frames, 255)
     path = tmp_path / "scan.mib"
@@ -162,7 +139,7 @@ def test_mib_round_trip(counts, tmp_path, depth, pad):
     info = probe_file(path, DataConfig(scan_shape=(16, 16)))
     assert (info.format, info.n_frames, info.detector_shape) == ("mib", 256, (K, K))
     ds = load_dataset(path, DataConfig(scan_shape=(16, 16)), EXPERIMENT)
-    np.testing.assert_array_equal(_detector_layout(ds), frames)
+    np.testing.assert_array_equal(detector_layout(ds), frames)
 
 
 def test_mib_quad_header_and_non_square_frames(tmp_path):
@@ -176,7 +153,7 @@ def test_mib_quad_header_and_non_square_frames(tmp_path):
     with pytest.raises(DatasetError, match="detector_crop_px"):
         load_dataset(path, DataConfig(scan_shape=(2, 2)), EXPERIMENT)
     ds = load_dataset(path, DataConfig(scan_shape=(2, 2), detector_crop_px=16), EXPERIMENT)
-    np.testing.assert_array_equal(_detector_layout(ds), frames[:, :, 4:20])
+    np.testing.assert_array_equal(detector_layout(ds), frames[:, :, 4:20])
 
 
 def test_chunked_pass_matches_and_reports_across_chunks(sim, tmp_path, monkeypatch):
@@ -185,7 +162,7 @@ def test_chunked_pass_matches_and_reports_across_chunks(sim, tmp_path, monkeypat
     np.save(path, cube)
     monkeypatch.setattr(load_module, "_CHUNK_BYTES", 1)  # one scan row per chunk
     ds = load_dataset(path, DataConfig(), EXPERIMENT)
-    np.testing.assert_array_equal(_detector_layout(ds), _frames(sim))
+    np.testing.assert_array_equal(detector_layout(ds), frame_stack(sim))
     cube[9, 3, 5, 5] = np.nan
     cube[12, 0, 1, 1] = np.inf
     cube[9, 4, 0, 0] = np.nan
@@ -214,7 +191,7 @@ def test_shared_dataset_loads_with_its_positions(shared_mixture_path):
         nominal = f["positions_nominal"][()]
         true = f["positions_true"][()]
     assert ds.patterns.shape == (1024, 64, 64)
-    np.testing.assert_array_equal(_detector_layout(ds), cube.reshape(1024, 64, 64))
+    np.testing.assert_array_equal(detector_layout(ds), cube.reshape(1024, 64, 64))
     np.testing.assert_array_equal(ds.positions_nominal_A, nominal)
     np.testing.assert_array_equal(ds.positions_true_A, true)
     assert ds.pixel_size_A == pytest.approx(0.343848, abs=1e-6)  # the README's value
@@ -239,7 +216,7 @@ def test_simulated_file_roundtrip_through_simulate_cli_layout(tmp_path):
 
 # ---- the loader's memory and its progress -----------------------------------------------------
 def test_load_bytes_counts_the_patterns_and_one_blocks_buffers(counts, tmp_path):
-    frames = _frames(counts).astype(np.uint16)
+    frames = frame_stack(counts).astype(np.uint16)
     rows = frames.reshape(16, 16, K, K)
     flyback = np.concatenate([rows, rows[:, :2]], axis=1).reshape(-1, K, K)
     path = tmp_path / "stack.npy"

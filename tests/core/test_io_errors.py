@@ -4,10 +4,11 @@ import h5py
 import numpy as np
 import pytest
 import zarr
+from _io_kit import EXPERIMENT, K, frame_stack
 from test_io_formats_merlin import mib_bytes
 
 import icgd_core.io.load as load_module
-from icgd_core.config import DataConfig, DataFormat, ExperimentConfig
+from icgd_core.config import DataConfig, DataFormat
 from icgd_core.io import (
     DatasetError,
     check_values,
@@ -16,30 +17,6 @@ from icgd_core.io import (
 )
 from icgd_core.simulate import ErrorCase
 from icgd_core.simulate.writer import write_simulation_h5
-
-EXPERIMENT = ExperimentConfig(
-    energy_eV=80e3, semiangle_mrad=30.0, detector_pixel_mrad=1.8975, scan_step_A=0.3
-)
-K = 48  # detector of the 16×16 fixtures
-
-
-@pytest.fixture(scope="module")
-def sim(sim_compress_16):
-    return sim_compress_16
-
-
-@pytest.fixture(scope="module")
-def counts(make_simulation):
-    """Integer-valued patterns (Poisson at 1e5 e/Å²), 16×16 scan, 48-px detector."""
-    return make_simulation(ErrorCase.NONE, dose=1e5)
-
-
-def _frames(sim):
-    return np.asarray(sim.patterns).reshape(-1, K, K)
-
-
-def _detector_layout(dataset):
-    return np.fft.fftshift(dataset.patterns, axes=(1, 2))
 
 
 # ---- errors: every one names the thing and the fix --------------------------------------------
@@ -88,7 +65,7 @@ def test_truncated_npy_names_the_byte_offset(sim, tmp_path):
 
 
 def test_truncated_and_corrupt_mib_name_frame_and_offset(counts, tmp_path):
-    frames = _frames(counts)[:8]
+    frames = frame_stack(counts)[:8]
     raw = mib_bytes(frames)
     record = 384 + K * K * 2
     path = tmp_path / "cut.mib"
@@ -241,7 +218,7 @@ def test_an_empty_pattern_is_kept_at_very_low_dose(make_simulation, tmp_path):
 
 def test_scan_shape_mismatch_suggests_shapes_and_offset(sim, tmp_path):
     path = tmp_path / "stack.npy"
-    frames = _frames(sim)
+    frames = frame_stack(sim)
     np.save(path, frames)
     message = _error(path, DataConfig(scan_shape=(15, 16)))
     assert "needs 240 frames but the file has 256" in message
@@ -288,7 +265,7 @@ def test_hdf5_data_outside_the_file_is_refused(sim, tmp_path):
 def test_corrupt_zarr_chunk_names_the_frames(sim, tmp_path):
     store = tmp_path / "c.zarr"
     arr = zarr.create_array(store=str(store), shape=(256, K, K), chunks=(64, K, K), dtype="f4")
-    arr[...] = _frames(sim)
+    arr[...] = frame_stack(sim)
     chunk = next(p for p in (store / "c").rglob("*") if p.is_file())
     chunk.write_bytes(chunk.read_bytes()[:100])
     message = _error(store, DataConfig(scan_shape=(16, 16)))
