@@ -356,6 +356,11 @@ def _calibrate(
         correction_rms_A=float(np.sqrt(np.mean(np.sum((offsets @ (matrix - np.eye(2))) ** 2, 1)))),
     )
     applied, reason = _decide(sign, uncertainty, diagnostics)
+    if applied and transposed:
+        reason += (
+            "; the detector axes are swapped relative to the scan: the patterns are transposed "
+            "for this run (set data.detector_transform = 'transpose' to read them so)"
+        )
     matrix.setflags(write=False)
     return CalibrationResult(
         matrix,

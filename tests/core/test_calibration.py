@@ -328,6 +328,8 @@ def test_transposed_detector_is_detected_and_corrected():
     transposed = np.swapaxes(patterns, 1, 2)
     result = calibrate(transposed, SCAN, nominal, STEP_A, PIXEL_INVA, JACOBIAN)
     assert result.transpose_detected
+    assert result.applied, result.reason
+    assert "data.detector_transform = 'transpose'" in result.reason  # the setting to make
     _assert_recovers(result.decomposition, CASES[case])
     corrected = apply_to_patterns(transposed, result)
     np.testing.assert_array_equal(corrected, patterns)
