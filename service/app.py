@@ -8,6 +8,7 @@ import asyncio
 import contextlib
 import logging
 from collections.abc import AsyncIterator
+from typing import Any
 
 from fastapi import FastAPI
 
@@ -25,6 +26,15 @@ __all__ = ["OpenModeRefused", "check_open_mode", "create_app", "openapi_json"]
 
 _log = logging.getLogger("icgd.service")
 _RECOVERY_PAGE = 500
+
+
+class _App(FastAPI):
+    """The app; its OpenAPI document describes the problem responses the server sends."""
+
+    def openapi(self) -> dict[str, Any]:
+        if self.openapi_schema is None:
+            self.openapi_schema = problems.document_problems(super().openapi())
+        return self.openapi_schema
 
 
 class OpenModeRefused(RuntimeError):
@@ -103,7 +113,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
 def create_app(settings: Settings | None = None) -> FastAPI:
     """A new app; ``settings`` default to the environment (``ICGD_*``). Nothing is opened
     until the lifespan starts (so the OpenAPI document can be built without storage)."""
-    app = FastAPI(
+    app = _App(
         title="icgd",
         summary="Scan-position correction for electron ptychography (iCGD), as a service",
         version=meta.software_version(),
@@ -120,13 +130,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(module.router)
     app.include_router(ui_router)
     _install_log_filter()
-
-    def openapi() -> dict:
-        if app.openapi_schema is None:
-            app.openapi_schema = problems.document_problems(FastAPI.openapi(app))
-        return app.openapi_schema
-
-    app.openapi = openapi  # type: ignore[method-assign]
     return app
 
 

@@ -318,7 +318,8 @@ async def create_dataset(
             )
         uploads = [await create_file_upload(state, dataset, entry) for entry in files]
         await state.maybe_finalize(dataset.id)
-        dataset = await off_loop(state.store.get_dataset, dataset.id) or dataset
+        current = await off_loop(state.store.get_dataset, dataset.id)
+        dataset = dataset if current is None else current
     response.headers["Location"] = str(request.url_for("get_dataset", dataset_id=dataset.id))
     return dataset_document(request, dataset, uploads)
 

@@ -9,7 +9,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime
 from functools import partial
-from typing import Annotated, Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, ParamSpec, TypeVar
 
 import anyio.to_thread
 from fastapi import Depends, Request
@@ -35,9 +35,10 @@ __all__ = [
 ]
 
 _T = TypeVar("_T")
+_P = ParamSpec("_P")
 
 
-async def off_loop(fn: Callable[..., _T], /, *args: Any, **kwargs: Any) -> _T:
+async def off_loop(fn: Callable[_P, _T], /, *args: _P.args, **kwargs: _P.kwargs) -> _T:
     """Run a blocking call (database, disk, hashing) in a worker thread."""
     return await anyio.to_thread.run_sync(partial(fn, *args, **kwargs))
 

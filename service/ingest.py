@@ -145,8 +145,8 @@ def finalize_dataset(
         elif not dest.exists():
             reason = f"file {entry['name']!r}: the received bytes are gone from the server"
             return store.update_dataset(dataset_id, DatasetStatus.INVALID, reason=reason)
-    info, reason = probe_dataset(dataset, probe_limits_for(dataset, settings))
-    if reason is not None:
-        _log.info("dataset %s is invalid: %s", dataset_id, reason)
-        return store.update_dataset(dataset_id, DatasetStatus.INVALID, reason=reason)
+    info, refusal = probe_dataset(dataset, probe_limits_for(dataset, settings))
+    if refusal is not None:
+        _log.info("dataset %s is invalid: %s", dataset_id, refusal)
+        return store.update_dataset(dataset_id, DatasetStatus.INVALID, reason=refusal)
     return store.update_dataset(dataset_id, DatasetStatus.READY, info=info)

@@ -95,7 +95,7 @@ def _manifest(root: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     import zarr
 
     group = zarr.open_group(str(root), mode="r")
-    arrays = []
+    arrays: list[dict[str, Any]] = []
     for key, node in group.members(max_depth=None):
         if isinstance(node, zarr.Array):
             arrays.append(
@@ -203,7 +203,7 @@ async def results_zarr_key(
             stat = await off_loop(os.stat, path)
         except OSError:
             stat = None
-    if stat is None or not stat_mode.S_ISREG(stat.st_mode):
+    if path is None or stat is None or not stat_mode.S_ISREG(stat.st_mode):
         raise Problem(
             404, f"the results store of job {job.id} has no key {key!r}", slug="not-found"
         )
@@ -234,6 +234,9 @@ class _Sink:
     def flush(self) -> None:
         pass
 
+    def close(self) -> None:
+        """Nothing to release (a writable file has it; `zipfile` leaves passed files open)."""
+
     def take(self) -> bytes:
         out, self.parts = b"".join(self.parts), []
         return out
@@ -258,7 +261,7 @@ def _zip_members(layout: Layout, job_id: str, results: Path) -> list[tuple[Path,
 
 def _zip_stream(members: list[tuple[Path, str]]) -> Iterator[bytes]:
     sink = _Sink()
-    with zipfile.ZipFile(sink, mode="w", compression=zipfile.ZIP_STORED) as archive:  # type: ignore[arg-type]
+    with zipfile.ZipFile(sink, mode="w", compression=zipfile.ZIP_STORED) as archive:
         for path, name in members:
             size = path.stat().st_size
             info = zipfile.ZipInfo.from_file(path, arcname=name)

@@ -34,6 +34,7 @@ import logging
 import os
 import secrets
 import stat
+import sys
 import threading
 import time
 from collections.abc import Iterator, Mapping
@@ -42,10 +43,8 @@ from datetime import datetime
 from pathlib import Path
 from urllib.parse import urlsplit
 
-try:
+if sys.platform != "win32":  # POSIX: the ended-sessions list is locked while rewritten
     import fcntl
-except ImportError:  # pragma: no cover - not on POSIX
-    fcntl = None  # type: ignore[assignment]
 
 __all__ = [
     "COOKIE",
@@ -264,7 +263,7 @@ class SessionKeeper:
 
     @contextlib.contextmanager
     def _file_lock(self) -> Iterator[None]:
-        if fcntl is None:  # pragma: no cover
+        if sys.platform == "win32":  # pragma: no cover - no flock
             yield
             return
         lock = self._ended_file.with_name(self._ended_file.name + ".lock")

@@ -182,7 +182,7 @@ async def receive_chunk(request: Request, state: ServiceState, upload: Upload, o
                 + f"; nothing of the chunk at offset {offset} was kept, retry later",
                 headers={"Upload-Offset": str(offset)},
             ) from exc
-        if chunk_hash is not None:
+        if checksum is not None and chunk_hash is not None:  # both or neither (above)
             if not connected:  # an unverifiable partial chunk is not kept
                 await off_loop(part.discard)
                 return offset

@@ -66,7 +66,13 @@ async def _complete_if_received(state: ServiceState, upload: Upload) -> Upload:
     if upload.completed is not None or upload.offset != upload.length:
         return upload
     await state.complete_received(upload.dataset_id)
-    return await off_loop(state.store.get_upload, upload.id) or upload
+    return await _refreshed(state, upload)
+
+
+async def _refreshed(state: ServiceState, upload: Upload) -> Upload:
+    """The upload's current record (``upload`` itself if it is gone meanwhile)."""
+    current = await off_loop(state.store.get_upload, upload.id)
+    return upload if current is None else current
 
 
 async def create_file_upload(
@@ -197,7 +203,7 @@ async def tus_create(request: Request, state: StateDep, user: CurrentUser) -> Re
     offset = upload.offset
     if request.headers.get("content-type") == OCTETS:
         offset = await receive_chunk(request, state, upload, 0)
-        upload = await off_loop(state.store.get_upload, upload.id) or upload
+        upload = await _refreshed(state, upload)
     if upload.completed is not None:
         await state.maybe_finalize(dataset.id)
     return Response(
@@ -290,7 +296,7 @@ async def tus_patch(
     upload = await _complete_if_received(state, upload)
     check_not_expired(upload)
     new_offset = await receive_chunk(request, state, upload, offset)
-    upload = await off_loop(state.store.get_upload, upload.id) or upload
+    upload = await _refreshed(state, upload)
     if upload.completed is not None:
         await state.maybe_finalize(dataset.id)
     return Response(status_code=204, headers=offset_headers(upload, new_offset))

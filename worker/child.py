@@ -47,7 +47,7 @@ from icgd_core.workflow import ReconstructionStopped, Stage, reconstruct, stage_
 from worker._protocol import SPEC_ENV, ChildExit, ChildSpec
 from worker.previews import write_previews
 from worker.progress import ProgressTracker, StageSpec
-from worker.store import ErrorKind, JobStatus, JobStore, StoreError, open_store
+from worker.store import Dataset, ErrorKind, JobStatus, JobStore, StoreError, open_store
 from worker.store.layout import Layout, path_names, scrub_paths
 
 __all__ = ["main", "run_job", "stage_specs"]
@@ -140,7 +140,7 @@ def _takes_on_block() -> bool:
         return False
 
 
-def _data_entry(record: Any, dataset_id: str) -> dict[str, Any]:
+def _data_entry(record: Dataset | None, dataset_id: str) -> dict[str, Any]:
     """The data file of a dataset record (whatever its place in `files`), with a path."""
     entry = None
     if record is not None and record.files:
@@ -327,9 +327,10 @@ class _Job:
         self.heart.start()
         self.dir.mkdir(parents=True, exist_ok=True)
         record = self.store.get_dataset(job.dataset_id)
-        entry = _data_entry(record, job.dataset_id)
+        entry = _data_entry(record, job.dataset_id)  # raises without a record
+        files = None if record is None else record.files
         try:
-            dataset = self._load(entry, config, record.files)
+            dataset = self._load(entry, config, files)
         except (_Cancelled, _Stop) as cause:  # while loading: nothing to save
             return self._stopped(cause, None, {})
         attrs = {

@@ -116,9 +116,11 @@ def analysis_config(result: Any) -> AnalysisConfig:
     """The ``analysis`` section of the config `result` was run with (the defaults for a result
     that carries none)."""
     text = getattr(result, "config_json", None)
+    if not isinstance(text, (str, bytes, bytearray)):  # no config (a test's result)
+        return AnalysisConfig()
     try:
         return ReconstructionConfig.model_validate_json(text).analysis
-    except (TypeError, ValueError):  # no config, or not one of ours (a test's result)
+    except (TypeError, ValueError):  # not one of ours
         return AnalysisConfig()
 
 
@@ -158,7 +160,9 @@ def analyse_precision(result: Any, config: AnalysisConfig | None = None) -> Prec
     if len(result.positions_final_A) < 2:
         return _declined("a single scan position: no region to analyse")
     lo, hi = analysis_region(result, config.max_region_A)
-    region = {"region_lo_A": tuple(map(float, lo)), "region_hi_A": tuple(map(float, hi))}
+    region_lo_A = (float(lo[0]), float(lo[1]))  # positions are (y, x)
+    region_hi_A = (float(hi[0]), float(hi[1]))
+    region = {"region_lo_A": region_lo_A, "region_hi_A": region_hi_A}
     if np.any(hi - lo < MIN_ANALYSIS_SIDE_A):
         return _declined(f"the scanned region ({(hi - lo)[0]:.3g} × {(hi - lo)[1]:.3g} Å) is "
                          f"smaller than {MIN_ANALYSIS_SIDE_A} Å on a side", **region)
@@ -173,10 +177,10 @@ def analyse_precision(result: Any, config: AnalysisConfig | None = None) -> Prec
         options = PrecisionOptions(
             fit=ColumnFitOptions(window_radius_A=config.fit_window_A),
             min_separation_A=config.min_separation_A,
-            pair=tuple(config.species),
+            pair=config.species,
             max_bond_A=config.max_bond_A,
-            region_lo_A=region["region_lo_A"],
-            region_hi_A=region["region_hi_A"],
+            region_lo_A=region_lo_A,
+            region_hi_A=region_hi_A,
         )
         report = precision_analysis(weak_phase_rad(crop), pixel, origin + first * pixel,
                                     options=options)
@@ -186,7 +190,8 @@ def analyse_precision(result: Any, config: AnalysisConfig | None = None) -> Prec
         logging.getLogger("icgd.worker").exception("the precision analysis failed")
         return _declined("the precision analysis failed (the worker's log has the details)",
                          **region)
-    return PrecisionOutcome(status="measured", report=report, **region)
+    return PrecisionOutcome(status="measured", report=report, region_lo_A=region_lo_A,
+                            region_hi_A=region_hi_A)
 
 
 # -- the HTML report -------------------------------------------------------------------------

@@ -255,18 +255,21 @@ class Supervisor:
         for slot in list(self._slots.values()):
             if slot.process.poll() is not None:
                 continue
-            job = store.get_job(slot.job_id)
-            ours = job is not None and job.worker_id == slot.worker_id
-            if ours and job.status == JobStatus.RUNNING and now - slot.renewed >= s.lease_s / 3:
+            found = store.get_job(slot.job_id)
+            # The job's record while this worker still holds it, else None.
+            job = found if found is not None and found.worker_id == slot.worker_id else None
+            if job is not None and job.status == JobStatus.RUNNING and (
+                now - slot.renewed >= s.lease_s / 3
+            ):
                 # Renew the lease while the child lives: it may still be starting (imports,
                 # dataset loading) or busy in one long iteration. Its own heartbeats carry
                 # the progress; an expired lease then means this host is gone.
                 store.heartbeat(slot.job_id, slot.worker_id, s.lease_s)
                 slot.renewed = now
-            if not ours or job.status != JobStatus.RUNNING:
+            if job is None or job.status != JobStatus.RUNNING:
                 # Settled by the child (it is exiting) or taken by another worker.
                 slot.gone_seen = slot.gone_seen or now
-                if not ours and slot.term_sent is None:
+                if job is None and slot.term_sent is None:
                     self._signal(slot, signal.SIGTERM, "the job is no longer held by it")
                 elif now - slot.gone_seen > s.kill_grace_s and slot.term_sent is None:
                     self._signal(slot, signal.SIGTERM, "it did not exit after ending the job")

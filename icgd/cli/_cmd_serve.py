@@ -136,5 +136,5 @@ def _run(args: argparse.Namespace) -> int:
         if supervisor is not None and supervisor_thread is not None:
             supervisor.stop()
             supervisor_thread.join()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        for sig, before in previous.items():
+            signal.signal(sig, before)

@@ -9,10 +9,17 @@ import argparse
 import math
 import os
 import sys
+from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
+from typing import TYPE_CHECKING, TypeVar
+
+if TYPE_CHECKING:  # imported where used, so that the client's other commands start light
+    from worker.store import JobStore, TokenInfo
 
 __all__ = ["register"]
+
+_T = TypeVar("_T")
 
 _DAY_S = 86400.0
 
@@ -73,7 +80,12 @@ def register(subparsers) -> None:
     revoke.set_defaults(run=_revoke)
 
 
-def _in_store(args: argparse.Namespace, command: str, work, errors: tuple[type, ...]):
+def _in_store(
+    args: argparse.Namespace,
+    command: str,
+    work: "Callable[[JobStore], _T]",
+    errors: tuple[type[Exception], ...],
+) -> _T | None:
     """``work(store)`` inside the job store the arguments name; None (a usage error) once a
     message on stderr says why it could not run: no store named, or ``errors`` raised."""
     from icgd.cli._cmd_serve import store_url_for
@@ -112,7 +124,7 @@ def _create(args: argparse.Namespace) -> int:
         print(f"--expires-in: {days!r} must be a positive number of days", file=sys.stderr)
         return EXIT_USAGE
 
-    def create(store):
+    def create(store: "JobStore") -> "tuple[str, TokenInfo]":
         token = store.create_token(user, None if days is None else days * _DAY_S)
         return token, next(t for t in store.list_tokens(user) if t.id == store.token_id(token))
 
@@ -154,7 +166,7 @@ def _revoke(args: argparse.Namespace) -> int:
     from icgd.cli import EXIT_USAGE
     from worker.store import StoreError
 
-    def revoke(store):
+    def revoke(store: "JobStore") -> "tuple[TokenInfo | None, TokenInfo]":
         before = {t.id: t for t in store.list_tokens()}.get(args.id.strip())
         return before, store.revoke_token(args.id.strip())
 

@@ -3,6 +3,7 @@
 import json
 import os
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -108,7 +109,7 @@ class Client:
 
     def upload(
         self,
-        paths: str | os.PathLike | list[str | os.PathLike] | tuple[str | os.PathLike, ...],
+        paths: str | os.PathLike | Sequence[str | os.PathLike],
         metadata: dict[str, Any] | None = None,
         name: str | None = None,
         progress: bool = True,

@@ -66,7 +66,9 @@ class Dataset:
 
 def _parse_sse(lines: Iterator[str]) -> Iterator[tuple[str, str, str | None]]:
     """Server-sent events from a line iterator: ``(event, data, id)`` per dispatched event."""
-    event, data, last_id = "message", [], None
+    event = "message"
+    data: list[str] = []
+    last_id: str | None = None
     for raw in lines:
         line = raw.rstrip("\r")
         if not line:
@@ -280,7 +282,7 @@ class Job:
         pause = _POLL_MIN_S
         while True:
             time.sleep(pause)
-            headers = {"If-None-Match": etag} if etag else {}
+            headers: dict[str, str] = {"If-None-Match": etag} if etag else {}
             response = self._transport.request(
                 "GET", f"/v1/jobs/{self.id}", headers=headers, ok=(304,)
             )

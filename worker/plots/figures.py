@@ -213,7 +213,7 @@ def probe_figure(probe: np.ndarray, pixel_size_A: float) -> Figure:
     probe = np.asarray(probe)
     figure = _figure("probe")
     left, right = figure.subplots(1, 2)
-    origin = -(np.asarray(probe.shape) // 2) * pixel_size_A
+    origin = tuple(-(n // 2) * pixel_size_A for n in probe.shape)
     amplitude = np.abs(probe)
     peak = float(amplitude.max()) if amplitude.size else 0.0
     _image_panel(figure, left, amplitude, pixel_size_A, origin, title="probe amplitude",
