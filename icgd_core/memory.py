@@ -6,9 +6,13 @@ fails as the user's mistake with the fix instead of as a ``MemoryError`` hours l
 
 The estimate is an upper bound of the arrays that are alive at the same time, in bytes:
 
-- **patterns**: the loaded float32 ``(N, K, K)`` stack (or the loader's own figure,
-  ``load_bytes``), the engine's amplitudes ``√I`` (in the engine's real precision) and, when
-  calibration is enabled, the transposed copy it may make;
+- **patterns**: the run of a single-use dataset (``load_dataset(..., single_use=True)``, as
+  the command line and a worker job load it) holds the patterns once: the loaded float32
+  ``(N, K, K)`` stack becomes the engine's amplitudes ``√I`` in place, and a transposition
+  found by the calibration is made in place too. So the part is the larger of the load's peak
+  (the loader's own figure ``load_bytes``: the stack plus one block being read) and the stack
+  plus what stands beside it later: the calibration's bounded working set and, in double
+  precision, the float64 amplitudes (a new array);
 - **object**: complex ``(H, W)`` over the field of view, i.e. the scan's extent plus one
   probe window, the engine's halo and its margin (``8 px + 10 %`` of the extent), on the
   reconstruction grid (``engine.upsample`` included; for ``auto`` the finest grid it may
@@ -28,6 +32,7 @@ from icgd_core.config import ConfigError, Precision, ReconstructionConfig, Upsam
 from icgd_core.physics import real_space_pixel_A
 
 __all__ = [
+    "CALIBRATION_WORK_BYTES",
     "OBJECT_COPIES",
     "PROBE_COPIES",
     "PROCESS_BASE_BYTES",
@@ -49,7 +54,9 @@ _HALO_PX = 1  # icgd_core.engine.grid.HALO_PX (not imported: that would load Sci
 _BATCH_ELEMENTS = 1 << 20  # icgd_core.engine.epie._BUFFER_ELEMENTS: window pixels per batch
 _MARGIN_PX = 8  # icgd_core.engine.state.initial_state: 8 px + 10 % of the scan's extent
 _MARGIN_FRACTION = 0.1
-_CALIBRATION_COPIES = 1  # apply_to_patterns transposes into a new float32 stack
+CALIBRATION_WORK_BYTES = 2 * 2**22 * 8
+"""The calibration's working set beside the patterns: a float64 block of 2²² values and its
+whole-number test (``icgd_core.calibration.com``)."""
 _FLOAT32 = 4
 _GIB = 2**30
 
@@ -59,7 +66,7 @@ class MemoryEstimate:
     """The memory a job needs, in bytes, by what holds it (see the module docstring)."""
 
     patterns: int
-    """Loaded patterns, the engine's amplitudes and calibration's transposed copy."""
+    """The pattern stack (held once, as the amplitudes) and what stands beside it."""
     object: int
     """Object-sized arrays over the field of view."""
     engine: int
@@ -117,8 +124,10 @@ def estimate_job_memory(
 
     stack = n * ky * kx * _FLOAT32
     loaded = int(load_bytes) if load_bytes is not None and load_bytes > 0 else stack
-    copies = _CALIBRATION_COPIES if config.calibration.enabled else 0
-    patterns = loaded + n * ky * kx * real_item + copies * stack
+    beside = n * ky * kx * real_item if double else 0  # float32 amplitudes are made in place
+    if config.calibration.enabled:
+        beside += CALIBRATION_WORK_BYTES
+    patterns = max(loaded, stack + beside)
 
     ey, ex = _extent_A(config, (ny, nx))
     extent_px = max(ey, ex) / pixel_A

@@ -58,6 +58,7 @@ from icgd_core.workflow_start import (
     rms_A,
     stage_plan,
     total_iterations,
+    transpose_patterns,
 )
 from icgd_core.workflow_types import (
     ProgressReport,
@@ -356,14 +357,25 @@ def reconstruct(
     partial result. Every ``checkpoint_every`` iterations ``on_checkpoint`` receives a
     :class:`Checkpoint`; ``resume_from`` continues from one, ending identical to an
     uninterrupted run.
+
+    Memory: a :attr:`~icgd_core.io.Dataset.single_use` dataset hands its patterns over; the
+    run reads the intensities it needs (upsample decision, calibration, initial probe, dose
+    premise) and then turns them into the engine's amplitudes in place, so it holds one
+    pattern-sized array, and the dataset is spent. Any other dataset is left as it is and the
+    run holds a copy (the amplitudes) beside it. Both give the same results, bit for bit.
     """
-    patterns = dataset.patterns
+    # A single-use dataset hands its patterns over: they become the amplitudes in place, once
+    # everything that reads the intensities (the upsample decision, calibration, the initial
+    # probe, the dose premise) has read them. Otherwise the dataset's patterns are left alone.
+    owned = dataset.single_use
+    patterns = dataset.take_patterns() if owned else dataset.patterns
     # On resume the same patterns give the same decision (no state behind it).
     decision, resolved = decide_upsample(patterns, config)
     message = decision.message() if decision.chosen else None
     if resume_from is None:
         checkpoint, patterns = initial_checkpoint(
-            dataset, resolved, callback, patterns, message, config_json=config.model_dump_json()
+            dataset, resolved, callback, patterns, message, config_json=config.model_dump_json(),
+            owned=owned,
         )
         if config.calibration.enabled:
             message = None  # the calibration's report carried it
@@ -372,15 +384,16 @@ def reconstruct(
             raise ValueError("the checkpoint was written by a run with a different config")
         checkpoint = resume_from
         if checkpoint.patterns_transposed:
-            patterns = np.swapaxes(patterns, -1, -2)
+            patterns = transpose_patterns(patterns, owned=owned)
         window = patterns.shape[-1] * decision.factor
         if np.shape(checkpoint.probe) != (window, window):
             raise ValueError(
                 f"the checkpoint's {np.shape(checkpoint.probe)} probe does not match the "
                 f"{window}-px window of engine.upsample = {decision.factor} on these patterns"
             )
-    plan = EpiePlan(patterns, resolved.engine)
-    check_counts(patterns, config, plan.noise_model)
+    plan = EpiePlan(patterns, resolved.engine, overwrite=owned)
+    del patterns  # owned: they are the plan's amplitudes now
+    check_counts(plan.mean_intensity, config, plan.noise_model)
     run = _Run(checkpoint, config, plan, tuple(dataset.scan_shape), decision)
     stages = stage_plan(config)
     total = total_iterations(config)

@@ -33,7 +33,11 @@ __all__ = [
     "rms_A",
     "stage_plan",
     "total_iterations",
+    "transpose_patterns",
 ]
+
+_TRANSPOSE_PATTERNS = 64
+"""Patterns transposed at a time in place (one block's copy is the extra memory)."""
 
 SHIFT_CLASSES = ("affine", "line", "lpf", "hpf", "unconstrained")
 """The per-class shift accumulators of a run (results' ``shifts/<name>``)."""
@@ -74,14 +78,30 @@ def decide_upsample(
     return decision, config.model_copy(update={"engine": engine})
 
 
+def transpose_patterns(patterns: np.ndarray, *, owned: bool) -> np.ndarray:
+    """The patterns with their detector axes swapped: a view (the engine's plan copies them
+    anyway), or (``owned``: the caller holds the only reference and hands it over)
+    ``patterns`` itself, transposed in place a block at a time, so that no second
+    pattern-sized array is made."""
+    if not owned:
+        return np.swapaxes(patterns, -1, -2)
+    if patterns.ndim != 3 or patterns.shape[-1] != patterns.shape[-2]:
+        raise ValueError(f"patterns: need a square (N, K, K) stack, got {patterns.shape}")
+    for first in range(0, patterns.shape[0], _TRANSPOSE_PATTERNS):
+        block = patterns[first : first + _TRANSPOSE_PATTERNS]
+        block[...] = np.swapaxes(block, -1, -2).copy()
+    return patterns
+
+
 def initial_checkpoint(
     dataset: Dataset, config: ReconstructionConfig, callback, patterns: np.ndarray,
-    message: str | None = None, *, config_json: str,
+    message: str | None = None, *, config_json: str, owned: bool = False,
 ) -> tuple[Checkpoint, np.ndarray]:
     """Stage 0 and the initial engine state, as a checkpoint at iteration 0 (and the patterns
     as calibrated). ``config`` has ``engine.upsample`` resolved (:func:`decide_upsample`);
     ``config_json`` is the run's own config, as the checkpoint records it. ``message`` rides on
-    the calibration's report."""
+    the calibration's report. ``owned``: ``patterns`` are the caller's alone (a single-use
+    dataset's), so a transposition found by the calibration is made in place."""
     started = time.perf_counter()
     geometry = check_geometry(config, patterns.shape[-2:])
     nominal = np.asarray(dataset.positions_nominal_A, dtype=np.float64)
@@ -107,8 +127,11 @@ def initial_checkpoint(
             calibration = result.as_dict()
             if result.applied:  # else the nominal raster and the patterns as they are
                 calibrated = apply_to_positions(nominal, nominal.mean(axis=0), result)
-                patterns = apply_to_patterns(patterns, result)
                 transposed = bool(result.transpose_detected)
+                if transposed and owned:  # as apply_to_patterns does, without a second stack
+                    patterns = transpose_patterns(patterns, owned=True)
+                else:
+                    patterns = apply_to_patterns(patterns, result)
         if callback is not None:
             callback(
                 ProgressReport(Stage.CALIBRATION, 1, 1, 0, total_iterations(config), float("nan"),
@@ -143,13 +166,15 @@ def total_iterations(config: ReconstructionConfig) -> int:
     return stage_plan(config)[-1][2] if stage_plan(config) else 0
 
 
-def check_counts(patterns: np.ndarray, config: ReconstructionConfig, model: NoiseModel) -> None:
+def check_counts(mean_counts: float, config: ReconstructionConfig, model: NoiseModel) -> None:
     """Refuse to refine positions from counted patterns too dark to say where they are
-    (``positions.min_counts_per_position``): the updates would fit the noise."""
+    (``positions.min_counts_per_position``): the updates would fit the noise. ``mean_counts``:
+    a pattern's mean total (:attr:`icgd_core.engine.EpiePlan.mean_intensity`, read before the
+    intensities became amplitudes)."""
     floor = config.positions.min_counts_per_position
     if config.mode is Mode.NONE or floor == 0 or model is not NoiseModel.POISSON:
         return  # intensities of uncounted data have no absolute scale to compare
-    mean = float(patterns.sum(axis=(-2, -1), dtype=np.float64).mean())
+    mean = float(mean_counts)
     if mean < floor:
         raise ConfigError(
             f"mode: the patterns hold {mean:.0f} electrons on average, fewer than the "

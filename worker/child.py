@@ -393,8 +393,11 @@ class _Job:
                     )
             if not _takes_on_block():
                 self._on_block(0.0)
-                return load_dataset(path, config.data, config.experiment)
-            return load_dataset(path, config.data, config.experiment, on_block=self._on_block)
+                return load_dataset(path, config.data, config.experiment, single_use=True)
+            # single use: the run takes the patterns over and computes in place (one stack)
+            return load_dataset(
+                path, config.data, config.experiment, on_block=self._on_block, single_use=True
+            )
         except DatasetError as exc:  # name the file as the user knows it, not the server path
             raise DatasetError(_named(str(exc), entry, files)) from exc
         except (ConfigError, _Cancelled, _Stop, _LeaseLost, MemoryError):

@@ -29,7 +29,7 @@ def _run(args) -> int:
 
     try:
         config = ReconstructionConfig.model_validate(json.loads(args.config.read_text()))
-        dataset = load_dataset(args.input, config.data, config.experiment)
+        dataset = load_dataset(args.input, config.data, config.experiment, single_use=True)
     except (OSError, json.JSONDecodeError, ValidationError, DatasetError) as error:
         print(f"icgd reconstruct: {error}", file=sys.stderr)
         return 2

@@ -21,7 +21,7 @@ import numpy as np
 
 __all__ = ["PatternLayout", "com_maps", "com_shot_noise"]
 
-_CHUNK_ELEMENTS = 2**24  # float64 working set per chunk: 128 MiB
+_CHUNK_ELEMENTS = 2**22  # float64 working set per chunk: 32 MiB (bounded beside the patterns)
 
 
 class PatternLayout(StrEnum):

@@ -106,9 +106,15 @@ class EpiePlan:
     ``patterns``: measured intensities ``(N, K, K)``, zero frequency at ``[0, 0]`` (ifftshifted,
     as :func:`icgd_core.io.load_dataset` returns them); negative values (background subtraction)
     count as zero. The plan owns reusable buffers, so one plan serves one pass at a time.
+
+    ``overwrite``: the caller hands ``patterns`` over (nobody reads them afterwards): when they
+    are a writeable C-contiguous array of the engine's real dtype, the amplitudes ``√I`` are
+    computed into that array, so the plan holds the one pattern-sized array there is; the
+    caller's intensities are then gone. Otherwise (or without ``overwrite``) the amplitudes
+    are a new array and ``patterns`` are left as they are. The values are the same either way.
     """
 
-    def __init__(self, patterns: np.ndarray, config: EngineConfig):
+    def __init__(self, patterns: np.ndarray, config: EngineConfig, *, overwrite: bool = False):
         if config.device is Device.CPU:
             pass
         elif config.device is Device.GPU:
@@ -136,7 +142,13 @@ class EpiePlan:
             raise ValueError(f"patterns: need real intensities, got dtype {patterns.dtype}")
         # In chunks of patterns, so that checking and converting need little memory beyond
         # the amplitudes themselves.
-        amplitudes = np.empty(patterns.shape, self.real_dtype)
+        in_place = (
+            overwrite
+            and patterns.dtype == self.real_dtype
+            and patterns.flags.c_contiguous
+            and patterns.flags.writeable
+        )
+        amplitudes = patterns if in_place else np.empty(patterns.shape, self.real_dtype)
         total = 0.0
         bad: list[int] = []
         counted = config.noise_model is NoiseModel.AUTO
@@ -165,6 +177,7 @@ class EpiePlan:
             float(np.max(amplitudes)) * 1e-10, float(np.finfo(self.real_dtype).tiny)
         )
         self.total_intensity = total
+        """``Σ I`` over every pattern (negative values as zero), in the data's units."""
         self.noise_model = _resolve_noise_model(config.noise_model, counted)
         self.intensity_floor = POISSON_FLOOR_FRACTION * total / amplitudes.size
         self.alpha = float(config.alpha)
@@ -191,6 +204,11 @@ class EpiePlan:
     def window_px(self) -> int:
         """``upsample × K``: probe window (and model diffraction window) side in pixels."""
         return self.detector_px * self.upsample
+
+    @property
+    def mean_intensity(self) -> float:
+        """``Σ I / N``: a pattern's mean total intensity (electrons, on counted data)."""
+        return self.total_intensity / self.n_positions
 
     @property
     def n_positions(self) -> int:

@@ -87,6 +87,20 @@ class EngineState:
         return int(self.positions_A.shape[0])
 
 
+_SUM_PATTERNS = 256
+"""Patterns summed at a time by :func:`initial_state` (no full-size clamped copy)."""
+
+
+def _pattern_sums(patterns: np.ndarray) -> np.ndarray:
+    """Per-pattern totals ``(N,)`` float64 of the intensities with negative values as zero,
+    a block of patterns at a time: the same sums as one whole-stack expression."""
+    sums = np.empty(patterns.shape[0], np.float64)
+    for first in range(0, patterns.shape[0], _SUM_PATTERNS):
+        block = np.maximum(patterns[first : first + _SUM_PATTERNS], 0)
+        sums[first : first + _SUM_PATTERNS] = np.sum(block, axis=(1, 2), dtype=np.float64)
+    return sums
+
+
 def initial_object(shape: tuple[int, int], dtype=np.complex64) -> np.ndarray:
     """The starting object: unit transmission everywhere (DESIGN.md §4.6)."""
     return np.ones(shape, dtype=dtype)
@@ -126,7 +140,7 @@ def initial_state(
         extent_px = float(np.max(np.ptp(positions, axis=0))) / pixel_size_A
         margin_px = 8 + int(np.ceil(0.1 * extent_px))
     grid = object_grid(positions, pixel_size_A, k, margin_px)
-    mean_sum = float(np.mean(np.sum(np.maximum(patterns, 0), axis=(1, 2), dtype=np.float64)))
+    mean_sum = float(np.mean(_pattern_sums(patterns)))
     probe = make_probe(
         k,
         experiment.energy_eV,

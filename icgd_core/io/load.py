@@ -2,8 +2,9 @@
 
 One pass over the file, a block of scan rows at a time: read (in the stored axis order, each
 frame reoriented by ``data.detector_transform``), drop fly-back columns, crop, bin,
-check for NaN/Inf, negative and empty patterns, ifftshift, store. A large memory-mapped file is
-therefore read once.
+check for NaN/Inf, negative and empty patterns, ifftshift, store. A large file is therefore read
+once, through bounded buffers (file reads, HDF5 hyperslabs; the readers map no file whose frames
+are contiguous), so the process holds the kept float32 patterns and one block at a time.
 """
 
 from collections.abc import Callable
@@ -34,7 +35,9 @@ from icgd_core.physics import real_space_pixel_A
 
 __all__ = ["Dataset", "check_values", "load_dataset", "load_source"]
 
-_CHUNK_BYTES = LOAD_BLOCK_BYTES
+_CHUNK_BYTES = LOAD_BLOCK_BYTES // 4
+"""Bytes of frames read at a time (whole scan rows, at least one): small beside the kept
+patterns, so that a block's copies (raw, float32, checked) add little to the load's peak."""
 # An all-zero pattern is implausible when patterns hold this many counts on average
 # (Poisson probability exp(-20) ≈ 2e-9); below it (very low dose) empty patterns are kept.
 _ZERO_PATTERN_MIN_MEAN = 20.0
@@ -68,6 +71,32 @@ class Dataset:
     """Whole-file checksum when the caller knows it (the service does)."""
     source: str = ""
     """Where the patterns came from, for messages."""
+    single_use: bool = False
+    """The patterns belong to this dataset alone and serve one reconstruction
+    (``load_dataset(..., single_use=True)``): :func:`icgd_core.workflow.reconstruct` takes them
+    over (:meth:`take_patterns`) and turns them into the engine's amplitudes in place, so a run
+    holds one pattern-sized array. The dataset is then spent: its ``patterns`` are empty and a
+    second reconstruction refuses it. Without it a run copies the patterns and leaves them."""
+
+    def take_patterns(self) -> np.ndarray:
+        """Hand the patterns of a :attr:`single_use` dataset over, writeable, to the caller,
+        who becomes their only holder; the dataset keeps an empty ``(0, K, K)`` stack. Raises
+        ``ValueError`` for a dataset that is not single-use or whose patterns were taken."""
+        if not self.single_use:
+            raise ValueError(
+                f"{self.source or 'dataset'}: its patterns may be shared, so they cannot be "
+                "taken over; load it with single_use=True"
+            )
+        patterns = self.patterns
+        if patterns.shape[0] == 0:
+            raise ValueError(
+                f"{self.source or 'dataset'}: its patterns were taken by an earlier "
+                "reconstruction (single_use); load the dataset again"
+            )
+        patterns.flags.writeable = True  # raises for a view of someone else's read-only array
+        # The one documented change of a frozen dataset: the stack moves to the caller.
+        object.__setattr__(self, "patterns", readonly(np.empty((0, *patterns.shape[1:]), REAL)))
+        return patterns
 
     @property
     def n_positions(self) -> int:
@@ -227,6 +256,16 @@ class _ValueTally:
             )
 
 
+def _ifftshift_into(out: np.ndarray, frames: np.ndarray) -> None:
+    """``out[...] = np.fft.ifftshift(frames, axes=(-2, -1))`` without the shifted copy."""
+    hy, hx = frames.shape[-2] // 2, frames.shape[-1] // 2
+    ky, kx = frames.shape[-2] - hy, frames.shape[-1] - hx  # ifftshift: out[i] = in[(i + h) % K]
+    out[:, :ky, :kx] = frames[:, hy:, hx:]
+    out[:, :ky, kx:] = frames[:, hy:, :hx]
+    out[:, ky:, :kx] = frames[:, :hy, hx:]
+    out[:, ky:, kx:] = frames[:, :hy, :hx]
+
+
 def _read_patterns(
     src: FrameSource, plan: ScanPlan, on_block: Callable[[float], None] | None
 ) -> np.ndarray:
@@ -250,7 +289,8 @@ def _read_patterns(
         raw = raw.reshape(r1 - r0, nx_rec, *src.frame_shape)[:, :nx]
         raw = raw.reshape(-1, *src.frame_shape)[:, y0 : y0 + cy, x0 : x0 + cx]
         frames = tally.add(_bin(raw.astype(REAL), plan.detector_bin), r0 * nx)
-        out[r0 * nx : r1 * nx] = np.fft.ifftshift(frames, axes=(-2, -1))
+        del raw
+        _ifftshift_into(out[r0 * nx : r1 * nx], frames)
         if on_block is not None:
             on_block(r1 / ny)
     tally.finish()
@@ -311,6 +351,8 @@ def load_source(
     experiment: ExperimentConfig,
     sha256: str | None,
     on_block: Callable[[float], None] | None = None,
+    *,
+    single_use: bool = False,
 ) -> Dataset:
     """The :class:`Dataset` of an open :class:`FrameSource` (what :func:`load_dataset` does
     once the file is open); for sources that are no file, such as a simulation in memory."""
@@ -335,6 +377,7 @@ def load_source(
         pixel_size_A=real_space_pixel_A(ky, pixel_invA),
         sha256=sha256,
         source=src.location,
+        single_use=single_use,
     )
 
 
@@ -345,6 +388,7 @@ def load_dataset(
     *,
     sha256: str | None = None,
     on_block: Callable[[float], None] | None = None,
+    single_use: bool = False,
 ) -> Dataset:
     """Read ``path`` as ``data`` says, with positions from the file or the raster.
 
@@ -358,6 +402,13 @@ def load_dataset(
 
     ``on_block(fraction)`` is called after each block of scan rows with the fraction of frames
     read so far, in (0, 1]; whatever it raises propagates (a worker stops a load this way).
+
+    ``single_use``: the dataset is for one reconstruction, which takes its patterns over and
+    holds them once, as amplitudes (:attr:`Dataset.single_use`); for a caller that reads
+    nothing of the patterns afterwards (the command line, a worker job).
+
+    The source is read through bounded buffers (file reads, HDF5 hyperslabs), not mapped, and
+    is closed on return: the process holds the kept patterns and one block at a time.
     """
     with open_source(path, data) as src:
-        return load_source(src, data, experiment, sha256, on_block)
+        return load_source(src, data, experiment, sha256, on_block, single_use=single_use)

@@ -32,6 +32,7 @@ from icgd_core.io.mib import (
     read_hdr,
 )
 from icgd_core.io.mib_raw import check_raw_layout, decode_raw
+from icgd_core.io.npy import read_contiguous_frames
 
 __all__ = ["open_mib"]
 
@@ -54,7 +55,12 @@ class _Part:
     first: MibHeader
     first_raw: bytes
     n_frames: int
-    records: np.memmap
+    record_dtype: np.dtype
+    """One frame as stored: its header bytes, then its pixels (read by file reads, not mapped)."""
+
+    def records(self, lo: int, hi: int) -> np.ndarray:
+        """Frames ``[lo, hi)`` of this file, headers and pixels, read into a new array."""
+        return read_contiguous_frames(self.path, self.record_dtype, (), 0, lo, hi)
 
 
 def _with_depth(first: MibHeader, hdr: MerlinHdr | None, path: str) -> MibHeader:
@@ -116,8 +122,7 @@ def _open_part(path: str, hdr: MerlinHdr | None) -> _Part:
     if first.is_raw:
         payload = ("data", np.uint8, (first.payload_bytes,))
     rec_dtype = np.dtype([("header", f"S{first.header_bytes}"), payload])
-    records = np.memmap(path, dtype=rec_dtype, mode="r", shape=(n_frames,))
-    return _Part(path, first, first_raw, n_frames, records)
+    return _Part(path, first, first_raw, n_frames, rec_dtype)
 
 
 def _order(parts: list[_Part], where: str, path: str) -> list[_Part]:
@@ -193,7 +198,7 @@ def open_mib(path: str, data: DataConfig) -> FrameSource:
     def read_part(part: _Part, lo: int, hi: int) -> np.ndarray:
         expected_fields = part.first_raw.split(b",", 7)[2:7]
         record = part.first.frame_bytes
-        block = part.records[lo:hi]
+        block = part.records(lo, hi)
         for i, raw in enumerate(block["header"]):
             offset = (lo + i) * record
             if not raw.startswith(MIB_MAGIC):

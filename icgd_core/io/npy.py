@@ -5,7 +5,7 @@ import os
 
 import numpy as np
 
-from icgd_core.config import DataConfig, DataFormat
+from icgd_core.config import AxisOrder, DataConfig, DataFormat
 from icgd_core.io._source import FrameSource
 from icgd_core.io.errors import DatasetError
 from icgd_core.io.layout import resolve_axis_order
@@ -85,14 +85,29 @@ def open_npy(path: str, data: DataConfig) -> FrameSource:
             f"{first_bad} on); re-copy or re-upload it",
             path=path,
         )
+    location = f"'{path}'"
+    order = resolve_axis_order(shape, data.axis_order, None, location=location, path=path)
     if math.prod(shape) == 0:
         array = np.zeros(shape, dtype=dtype)
-    else:
+    elif not fortran and order in _CONTIGUOUS_FRAMES:
+        # Frames lie one after another: read them with plain file reads into a buffer of the
+        # block's size, so no page of the file stays mapped (and counted) in this process.
+        return FrameSource(
+            format=DataFormat.NPY,
+            path=path,
+            location=location,
+            array=None,
+            shape=shape,
+            dtype=dtype,
+            read_frames=_frame_reader(path, shape, dtype, offset),
+            size_bytes=size,
+            axis_order=order,
+            detector_transform=data.detector_transform,
+        )
+    else:  # strided frames (Fortran order, detector axes first): a mapping read block by block
         array = np.memmap(
             path, dtype=dtype, mode="r", offset=offset, shape=shape, order="F" if fortran else "C"
         )
-    location = f"'{path}'"
-    order = resolve_axis_order(shape, data.axis_order, None, location=location, path=path)
     return FrameSource(
         format=DataFormat.NPY,
         path=path,
@@ -102,3 +117,35 @@ def open_npy(path: str, data: DataConfig) -> FrameSource:
         axis_order=order,
         detector_transform=data.detector_transform,
     )
+
+
+_CONTIGUOUS_FRAMES = (AxisOrder.FRAMES_FIRST, AxisOrder.SCAN_SCAN_DET_DET)
+"""Axis orders whose C-order frames are contiguous, one after another, in flat index order."""
+
+
+def read_contiguous_frames(
+    path: str, dtype: np.dtype, frame_shape: tuple[int, ...], offset: int, start: int, stop: int
+) -> np.ndarray:
+    """Frames ``[start, stop)`` of ``frame_shape`` items of ``dtype`` stored one after another
+    from byte ``offset`` of ``path``, read into a new array (no mapping); short reads raise."""
+    per_frame = math.prod(frame_shape)
+    count = max(0, stop - start) * per_frame
+    with open(path, "rb") as fh:
+        fh.seek(offset + start * per_frame * dtype.itemsize)
+        out = np.fromfile(fh, dtype=dtype, count=count)
+    if out.size != count:
+        raise OSError(
+            f"read {out.size} of {count} values at byte offset "
+            f"{offset + start * per_frame * dtype.itemsize}: the file is shorter than its header"
+        )
+    return out.reshape(-1, *frame_shape)
+
+
+def _frame_reader(path: str, shape: tuple[int, ...], dtype: np.dtype, offset: int):
+    """``read_frames(start, stop)`` of a C-order array whose last two axes are a frame."""
+    frame_shape = tuple(shape[-2:])
+
+    def read(start: int, stop: int) -> np.ndarray:
+        return read_contiguous_frames(path, dtype, frame_shape, offset, start, stop)
+
+    return read

@@ -158,17 +158,24 @@ def test_the_overlap_threshold_is_the_probe_diameter():
 
 
 def test_memory_estimate_counts_patterns_object_and_engine():
-    from icgd_core.memory import PROCESS_BASE_BYTES, estimate_job_memory, estimate_job_memory_bytes
+    from icgd_core.memory import (
+        CALIBRATION_WORK_BYTES,
+        PROCESS_BASE_BYTES,
+        estimate_job_memory,
+        estimate_job_memory_bytes,
+    )
 
     config = example_config()
     est = estimate_job_memory(config, (32, 32), (64, 64))
     stack = 32 * 32 * 64 * 64 * 4
-    assert est.patterns == 3 * stack  # loaded, amplitudes, calibration's transposed copy
+    assert est.patterns == stack + CALIBRATION_WORK_BYTES  # the stack once (amplitudes in place)
     no_cal = _with("calibration", enabled=False)
-    assert estimate_job_memory(no_cal, (32, 32), (64, 64)).patterns == 2 * stack
-    assert estimate_job_memory(config, (32, 32), (64, 64), load_bytes=10**9).patterns == (
-        10**9 + 2 * stack
-    )
+    assert estimate_job_memory(no_cal, (32, 32), (64, 64)).patterns == stack
+    assert estimate_job_memory(config, (32, 32), (64, 64), load_bytes=10**9).patterns == 10**9
+    double_patterns = estimate_job_memory(
+        _with("engine", precision="complex128"), (32, 32), (64, 64)
+    ).patterns
+    assert double_patterns == 3 * stack + CALIBRATION_WORK_BYTES  # float64 amplitudes beside
     assert est.base == PROCESS_BASE_BYTES
     assert est.total == est.patterns + est.object + est.engine + est.base
     assert estimate_job_memory_bytes(config, (32, 32), (64, 64)) == est.total
@@ -231,10 +238,10 @@ def test_a_field_of_view_too_large_for_memory_names_the_step():
 def test_patterns_too_large_for_memory_name_the_detector_binning():
     from icgd_core.memory import check_job_memory
 
-    config = example_config()  # 512 x 512 positions of 256 x 256 px: 64 GiB each copy
+    config = example_config()  # 512 x 512 positions of 256 x 256 px: 64 GiB, held once
     with pytest.raises(ConfigError, match=r"^data\.detector_bin: .*data\.detector_crop_px"):
-        check_job_memory(config, (512, 512), (256, 256), 100 * 2**30)
-    assert check_job_memory(config, (512, 512), (64, 64), 100 * 2**30).total < 100 * 2**30
+        check_job_memory(config, (512, 512), (256, 256), 48 * 2**30)
+    assert check_job_memory(config, (512, 512), (64, 64), 48 * 2**30).total < 48 * 2**30
 
 
 def test_a_large_upsampled_window_names_upsample():

@@ -62,7 +62,7 @@ CASES = {
             (1000, 1000), (64, 64), 64 * _GIB),
         "engine.upsample"),
     "patterns too large": (
-        lambda: check_job_memory(_config(), (512, 512), (256, 256), 100 * _GIB),
+        lambda: check_job_memory(_config(), (512, 512), (256, 256), 48 * _GIB),
         "data.detector_bin"),
     "upsampled windows too large": (
         lambda: check_job_memory(_config(engine={"upsample": 4}), (4, 4), (1024, 1024), 2 * _GIB),
