@@ -411,8 +411,16 @@ def reconstruct(
                 run.history[stage.value] = run.state.positions_A.copy()
             if callback is not None:
                 callback(
-                    ProgressReport(stage, run.iteration - first, end - first, run.iteration - 1,
-                                   total, run.error[-1], update_rms, message=message)
+                    ProgressReport(
+                        stage=stage,
+                        stage_iteration=run.iteration - first,
+                        stage_iterations_total=end - first,
+                        iteration=run.iteration - 1,
+                        iterations_total=total,
+                        error=run.error[-1],
+                        position_update_rms_A=update_rms,
+                        message=message,
+                    )
                 )
                 message = None  # the decision is reported once, with the first report
             if on_checkpoint is not None and checkpoint_every and (

@@ -134,8 +134,16 @@ def initial_checkpoint(
                     patterns = apply_to_patterns(patterns, result)
         if callback is not None:
             callback(
-                ProgressReport(Stage.CALIBRATION, 1, 1, 0, total_iterations(config), float("nan"),
-                               rms_A(calibrated - nominal), message=message)
+                ProgressReport(
+                    stage=Stage.CALIBRATION,
+                    stage_iteration=1,
+                    stage_iterations_total=1,
+                    iteration=0,
+                    iterations_total=total_iterations(config),
+                    error=float("nan"),  # no model yet
+                    position_update_rms_A=rms_A(calibrated - nominal),
+                    message=message,
+                )
             )
     state = initial_state(
         patterns, calibrated, geometry.pixel_size_A, config.experiment, config.data,

@@ -44,7 +44,7 @@ _COMPARISON_TITLES = {
 }
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ProgressReport:
     """One iteration's report to the caller's callback.
 
