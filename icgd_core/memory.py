@@ -55,8 +55,9 @@ _BATCH_ELEMENTS = 1 << 20  # icgd_core.engine.epie._BUFFER_ELEMENTS: window pixe
 _MARGIN_PX = 8  # icgd_core.engine.state.initial_state: 8 px + 10 % of the scan's extent
 _MARGIN_FRACTION = 0.1
 CALIBRATION_WORK_BYTES = 2 * 2**22 * 8
-"""The calibration's working set beside the patterns: a float64 block of 2²² values and its
-whole-number test (``icgd_core.calibration.com``)."""
+"""The calibration's working set beside the patterns at most: a float64 block of 2²² values
+(whole patterns, fewer when the stack is smaller) and its whole-number test
+(``icgd_core.calibration.com``)."""
 _FLOAT32 = 4
 _GIB = 2**30
 
@@ -125,8 +126,9 @@ def estimate_job_memory(
     stack = n * ky * kx * _FLOAT32
     loaded = int(load_bytes) if load_bytes is not None and load_bytes > 0 else stack
     beside = n * ky * kx * real_item if double else 0  # float32 amplitudes are made in place
-    if config.calibration.enabled:
-        beside += CALIBRATION_WORK_BYTES
+    if config.calibration.enabled:  # its float64 blocks hold whole patterns, at most the stack
+        block_values = min(n * ky * kx, max(CALIBRATION_WORK_BYTES // 16, ky * kx))
+        beside += 16 * block_values
     patterns = max(loaded, stack + beside)
 
     ey, ex = _extent_A(config, (ny, nx))
