@@ -58,16 +58,7 @@ def resolve_source(state: ServiceState, raw: str) -> tuple[Path, int]:
         )
     path = Path(raw)
     if not path.is_absolute():
-        raise validation_problem(
-            [
-                FieldError(
-                    loc=["source", "path"],
-                    msg=f"{raw!r} must be an absolute path",
-                    type="value_error",
-                )
-            ],
-            prefix=("body",),
-        )
+        raise _path_problem(f"{raw!r} must be an absolute path")
     resolved = path.resolve()
     if not _inside(resolved, roots):
         raise Problem(
@@ -86,16 +77,7 @@ def resolve_source(state: ServiceState, raw: str) -> tuple[Path, int]:
             slug="forbidden-source",
         )
     if not resolved.exists():
-        raise validation_problem(
-            [
-                FieldError(
-                    loc=["source", "path"],
-                    msg=f"{raw!r} does not exist on the server",
-                    type="value_error",
-                )
-            ],
-            prefix=("body",),
-        )
+        raise _path_problem(f"{raw!r} does not exist on the server")
     try:
         if resolved.is_dir():
             size = _folder_size(resolved, raw, roots, state.settings.max_source_entries)
@@ -103,17 +85,17 @@ def resolve_source(state: ServiceState, raw: str) -> tuple[Path, int]:
             size = resolved.stat().st_size
     except OSError as exc:
         _log.warning("cannot read the source %s: %s", resolved, exc)
-        raise validation_problem(
-            [
-                FieldError(
-                    loc=["source", "path"],
-                    msg=f"{raw!r} cannot be read by the server (permissions or I/O error)",
-                    type="value_error",
-                )
-            ],
-            prefix=("body",),
+        raise _path_problem(
+            f"{raw!r} cannot be read by the server (permissions or I/O error)"
         ) from None
     return resolved, size
+
+
+def _path_problem(message: str) -> Problem:
+    """A 422 at ``source.path`` of the request body."""
+    return validation_problem(
+        [FieldError(loc=["source", "path"], msg=message, type="value_error")], prefix=("body",)
+    )
 
 
 def _inside(path: Path, roots: list[Path]) -> bool:

@@ -23,7 +23,6 @@ the report; a checkpoint every `checkpoint_every` iterations, used on a later at
 
 from __future__ import annotations
 
-import inspect
 import logging
 import os
 import shutil
@@ -130,14 +129,6 @@ def _memory_limit_bytes() -> int | None:
         except ValueError:
             _log.warning("ignoring %s=%r: not a whole number of bytes", MEMORY_LIMIT_ENV, text)
     return default_memory_limit_bytes()
-
-
-def _takes_on_block() -> bool:
-    """Whether this `load_dataset` reports each block (`on_block=`)."""
-    try:
-        return "on_block" in inspect.signature(load_dataset).parameters
-    except (TypeError, ValueError):
-        return False
 
 
 def _data_entry(record: Dataset | None, dataset_id: str) -> dict[str, Any]:
@@ -391,9 +382,6 @@ class _Job:
                         limit,
                         load_bytes=getattr(info, "load_bytes", None),
                     )
-            if not _takes_on_block():
-                self._on_block(0.0)
-                return load_dataset(path, config.data, config.experiment, single_use=True)
             # single use: the run takes the patterns over and computes in place (one stack)
             return load_dataset(
                 path, config.data, config.experiment, on_block=self._on_block, single_use=True

@@ -1,7 +1,8 @@
 """TIFF stacks: one frame per page (multi-page TIFF), or an ImageJ hyperstack, through tifffile.
 
 The file is parsed by ``tifffile`` (BSD-3-Clause) from a file object the reader opened itself,
-so nothing but the file is read. The frames are tifffile's first series: a multi-page stack
+with its multi-file series readers off (:data:`_SINGLE_FILE`), so nothing but the file is read.
+The frames are tifffile's first series: a multi-page stack
 ``(frames, det_y, det_x)``, an ImageJ hyperstack ``(…, det_y, det_x)`` (axes ``TZC`` before
 ``YX``), or tifffile's own ``shaped`` series. Only uncompressed, strip-organised pages are read
 (the bytes each page declares are checked against the file before a frame is read); a
@@ -91,6 +92,12 @@ def _check_bytes(path: str, page: Any, index: int, size: int) -> None:
             )
 
 
+_SINGLE_FILE = {"_multifile": False, "is_ome": False, "is_mmstack": False, "is_ndtiff": False}
+"""tifffile's readers of multi-file series (OME-TIFF, Micro-Manager, NDTiff) open the files
+their metadata name, beside the file or anywhere a ``../`` leads: turned off, so that only the
+uploaded file is read (such a file is read as the pages it holds itself)."""
+
+
 def _scan_axes(series: Any, path: str) -> tuple[int, int] | None:
     """``(scan_y, scan_x)`` the hyperstack's metadata declare, or none for a frame stack."""
     shape = tuple(int(s) for s in series.shape)
@@ -152,7 +159,7 @@ def open_tiff(path: str, data: DataConfig) -> FrameSource:
     fh = open(path, "rb")  # noqa: SIM115  (closed with the source)
     try:
         try:
-            tif = tifffile.TiffFile(fh)
+            tif = tifffile.TiffFile(fh, **_SINGLE_FILE)
             series = tif.series[0] if tif.series else None
             pages = list(series.pages) if series is not None else []
         except Exception as exc:  # tifffile raises many types for a corrupt header

@@ -119,3 +119,39 @@ def test_garbage_after_the_signature_is_refused(tmp_path):
     path.write_bytes(b"II*\x00" + b"\xff" * 60)
     with pytest.raises(DatasetError, match=r"no readable image.*byte offset 4"):
         probe_file(path, DataConfig())
+
+
+def test_an_ome_tiff_naming_a_file_outside_it_reads_only_itself(tmp_path):
+    """OME-XML may name other files (``UUID FileName``), ``../`` included; tifffile would open
+    them. The reader must read the uploaded file alone."""
+    import re
+    import sys
+
+    secret = tmp_path / "secret.ome.tif"
+    tifffile.imwrite(secret, np.full((1, 8, 8), 7, np.uint16), ome=True)
+    upload = tmp_path / "upload"
+    upload.mkdir()
+    path = upload / "scan.ome.tif"
+    tifffile.imwrite(
+        path, np.full((2, 8, 8), 3, np.uint16), ome=True, photometric="minisblack",
+        metadata={"axes": "TYX"},
+    )
+    xml = tifffile.tiffcomment(path)
+    xml = re.sub(r'SizeT="2"', 'SizeT="3"', xml).replace(
+        "</Pixels>",
+        '<TiffData IFD="0" FirstT="2" PlaneCount="1">'
+        '<UUID FileName="../secret.ome.tif">urn:uuid:x</UUID></TiffData></Pixels>',
+    )
+    tifffile.tiffcomment(path, xml.encode())
+    with tifffile.TiffFile(path) as unguarded:  # the hostile file works as meant
+        assert unguarded.series[0].shape[0] == 3
+    opened: list[str] = []
+
+    def audit(event, args):
+        if event == "open" and isinstance(args[0], str | bytes) and "secret" in str(args[0]):
+            opened.append(str(args[0]))
+
+    sys.addaudithook(audit)  # stays for the process: it records, it never raises
+    dataset = load_dataset(path, DataConfig(scan_shape=(1, 2)), EXPERIMENT)
+    assert opened == []
+    np.testing.assert_array_equal(dataset.patterns, np.full((2, 8, 8), 3.0))  # its own pages
