@@ -7,6 +7,7 @@ Lengths in Å, angles in mrad (rad inside formulas), energies in eV. Arrays foll
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from icgd_core.fft import fftfreq_grid, ifft2
 
@@ -38,11 +39,11 @@ def detector_pixel_invA(
     energy_eV: float, *, pixel_mrad: float | None = None, pixel_invA: float | None = None
 ) -> float:
     """Detector pixel in 1/Å, from its angular size in mrad or given directly."""
-    if (pixel_mrad is None) == (pixel_invA is None):
-        raise ValueError("give exactly one of pixel_mrad or pixel_invA")
-    if pixel_invA is not None:
+    if pixel_invA is not None and pixel_mrad is None:
         return float(pixel_invA)
-    return float(pixel_mrad) * 1e-3 / wavelength_A(energy_eV)
+    if pixel_mrad is not None and pixel_invA is None:
+        return float(pixel_mrad) * 1e-3 / wavelength_A(energy_eV)
+    raise ValueError("give exactly one of pixel_mrad or pixel_invA")
 
 
 def real_space_pixel_A(window_px: int, pixel_invA: float) -> float:
@@ -72,7 +73,9 @@ class Aberrations:
     C30_A: float = 0.0
 
 
-def _aberration_phase(theta: np.ndarray, phi: np.ndarray, lam_A: float, ab: Aberrations):
+def _aberration_phase(
+    theta: npt.NDArray[np.float64], phi: npt.NDArray[np.float64], lam_A: float, ab: Aberrations
+) -> npt.NDArray[np.float64]:
     """Aberration function χ(θ, φ) in rad (θ in rad)."""
     chi = (
         0.5 * theta**2 * (ab.C10_A + ab.C12_A * np.cos(2 * (phi - np.deg2rad(ab.C12_angle_deg))))
@@ -80,7 +83,8 @@ def _aberration_phase(theta: np.ndarray, phi: np.ndarray, lam_A: float, ab: Aber
         + theta**3 / 3.0 * ab.C23_A * np.cos(3 * (phi - np.deg2rad(ab.C23_angle_deg)))
         + 0.25 * theta**4 * ab.C30_A
     )
-    return 2.0 * np.pi / lam_A * chi
+    phase: npt.NDArray[np.float64] = 2.0 * np.pi / lam_A * chi
+    return phase
 
 
 def make_probe(
@@ -91,7 +95,7 @@ def make_probe(
     aberrations: Aberrations,
     *,
     total_intensity: float = 1.0,
-) -> np.ndarray:
+) -> npt.NDArray[np.complex64]:
     """The probe in real space, complex64 ``(K, K)``, centred at pixel ``(K//2, K//2)``.
 
     A circular aperture of ``semiangle_mrad`` (edge anti-aliased over one detector pixel) times
@@ -111,7 +115,7 @@ def make_probe(
     return probe.astype(np.complex64)
 
 
-def shift_ramps(shifts_px: np.ndarray, window_px: int) -> np.ndarray:
+def shift_ramps(shifts_px: npt.ArrayLike, window_px: int) -> npt.NDArray[np.complex64]:
     """Fourier phase ramps ``(B, K, K)`` complex64 that shift a window by ``shifts_px`` (B, 2).
 
     Multiplying a window's FFT by the ramp moves its content by ``+shift`` pixels (y, x).
@@ -122,7 +126,8 @@ def shift_ramps(shifts_px: np.ndarray, window_px: int) -> np.ndarray:
     shifts = np.asarray(shifts_px, dtype=np.float64)
     ramp_y = np.exp(-2j * np.pi * shifts[:, 0, None] * freq[None, :]).astype(np.complex64)
     ramp_x = np.exp(-2j * np.pi * shifts[:, 1, None] * freq[None, :]).astype(np.complex64)
-    return ramp_y[:, :, None] * ramp_x[:, None, :]
+    ramps: npt.NDArray[np.complex64] = ramp_y[:, :, None] * ramp_x[:, None, :]
+    return ramps
 
 
 def fourier_shift(a: np.ndarray, shift_px: tuple[float, float]) -> np.ndarray:

@@ -57,14 +57,14 @@ def _write_array(group: zarr.Group, key: str, data: np.ndarray, **attrs: Any) ->
     parent, _, name = key.rpartition("/")
     target = group.require_group(parent) if parent else group
     chunks = tuple(min(s, _OBJECT_CHUNK) for s in data.shape) if data.ndim else ()
-    array = target.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunks or None)
+    array = target.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunks)
     array[...] = data
     array.attrs.update(attrs)
 
 
 def write_results(
     result: ReconstructionResult,
-    path: str | os.PathLike,
+    path: str | os.PathLike[str],
     *,
     attrs: Mapping[str, Any] | None = None,
     analysis: Mapping[str, np.ndarray | tuple[np.ndarray, Mapping[str, Any]]] | None = None,

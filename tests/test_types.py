@@ -1,6 +1,7 @@
 """The type checker passes where the project asks for it (`[tool.mypy]` in pyproject.toml:
-the service, the worker and the client with mypy's default rules plus unused ``type: ignore``
-comments, the job store strictly), and that configuration does catch type errors."""
+the service, the worker, the client and the numerical core with mypy's default rules plus
+unused ``type: ignore`` comments, the job store and most of the core strictly), and that
+configuration does catch type errors."""
 
 import re
 import subprocess
@@ -12,12 +13,20 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "pyproject.toml"
 
 # Modules written into a scratch folder, each with one error the configuration must report
-# (path → error code); `_loose.py` outside the store is fine under the default rules.
+# (path → error code); the `_loose.py` modules, outside the strict ones, are fine under the
+# default rules.
+_LOOSE = "def f(x):\n    return x\n"
 _PLANTED = {
     "service/_wrong_return.py": ("def f() -> int:\n    return 'one'\n", "return-value"),
     "icgd/_unused_ignore.py": ("x: int = 1  # type: ignore[assignment]\n", "unused-ignore"),
-    "worker/_loose.py": ("def f(x):\n    return x\n", None),
-    "worker/store/_untyped.py": ("def f(x):\n    return x\n", "no-untyped-def"),
+    "worker/_loose.py": (_LOOSE, None),
+    "worker/store/_untyped.py": (_LOOSE, "no-untyped-def"),
+    "icgd_core/io/_untyped.py": (_LOOSE, "no-untyped-def"),
+    "icgd_core/analysis/_any_return.py": (
+        "from typing import Any\n\n\ndef f(x: Any) -> int:\n    return x\n",
+        "no-any-return",
+    ),
+    "icgd_core/engine/_loose.py": (_LOOSE, None),
 }
 
 
@@ -34,7 +43,7 @@ def _mypy(cwd: Path, cache: Path, *files: str) -> subprocess.CompletedProcess[st
 
 def test_mypy_passes_on_the_configured_packages(tmp_path: Path) -> None:
     files = tomllib.loads(CONFIG.read_text())["tool"]["mypy"]["files"]
-    assert {"worker", "service", "icgd"} <= set(files)
+    assert {"worker", "service", "icgd", "icgd_core"} <= set(files)
     done = _mypy(ROOT, tmp_path / "cache")
     assert done.returncode == 0, done.stdout + done.stderr
     assert "Success: no issues found" in done.stdout

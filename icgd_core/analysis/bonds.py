@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from icgd_core.analysis._checks import check_labels, check_positions
 
@@ -55,26 +56,28 @@ def _sublattices(positions: np.ndarray, max_bond_A: float) -> list[tuple[np.ndar
     distance = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
     adjacent = (distance <= max_bond_A) & ~np.eye(len(positions), dtype=bool)
     colour = np.full(len(positions), -1)
-    components = []
+    components: list[tuple[np.ndarray, ...]] = []
     for seed in range(len(positions)):
         if colour[seed] >= 0:
             continue
         colour[seed] = 0
-        queue, members, bipartite = [seed], [seed], True
+        queue: list[int] = [seed]
+        members: list[int] = [seed]
+        bipartite = True
         while queue:
             i = queue.pop()
             for j in np.flatnonzero(adjacent[i]):
                 if colour[j] < 0:
                     colour[j] = 1 - colour[i]
-                    queue.append(j)
-                    members.append(j)
+                    queue.append(int(j))
+                    members.append(int(j))
                 elif colour[j] == colour[i]:
                     bipartite = False
-        members = np.array(members)
+        found = np.array(members)
         if bipartite:
-            components.append((members[colour[members] == 0], members[colour[members] == 1]))
+            components.append((found[colour[found] == 0], found[colour[found] == 1]))
         else:
-            components.append((members,))
+            components.append((found,))
     return components
 
 
@@ -119,8 +122,8 @@ def classify_species(
 
 
 def bond_statistics(
-    positions_A: np.ndarray,
-    labels,
+    positions_A: npt.ArrayLike,
+    labels: npt.ArrayLike,
     *,
     pair: tuple[str, str] = ("Mo", "S2"),
     max_distance_A: float,
@@ -133,13 +136,15 @@ def bond_statistics(
         raise ValueError(f"max_distance_A must be a finite length > 0 Å, got {max_distance_A}")
     centres = np.flatnonzero(labels == pair[0])
     partners = np.flatnonzero(labels == pair[1])
-    distances, bonds, angles = [], [], []
+    distances: list[float] = []
+    bonds: list[tuple[int, int]] = []
+    angles: list[float] = []
     for c in centres:
         vectors = positions[partners] - positions[c]
         length = np.hypot(vectors[:, 0], vectors[:, 1])
         near = length <= max_distance_A
         distances.extend(length[near])
-        bonds.extend((c, p) for p in partners[near])
+        bonds.extend((int(c), int(p)) for p in partners[near])
         unit = vectors[near] / length[near, None]
         for i in range(len(unit)):
             for j in range(i + 1, len(unit)):
@@ -148,15 +153,15 @@ def bond_statistics(
     if not distances:
         raise ValueError(f"no {pair[0]}–{pair[1]} bond shorter than max_distance_A "
                          f"({max_distance_A} Å): check the labels or raise max_distance_A")
-    distances = np.asarray(distances)
-    angles = np.asarray(angles, dtype=np.float64)
+    lengths = np.asarray(distances)
+    between = np.asarray(angles, dtype=np.float64)
     return BondStatistics(
-        pair=tuple(pair),
-        distances_A=distances,
+        pair=(pair[0], pair[1]),
+        distances_A=lengths,
         bonds=np.asarray(bonds, dtype=np.int64).reshape(-1, 2),
-        angles_deg=angles,
-        distance_mean_A=float(distances.mean()),
-        distance_std_A=float(distances.std()),
-        angle_mean_deg=float(angles.mean()) if angles.size else math.nan,
-        angle_std_deg=float(angles.std()) if angles.size else math.nan,
+        angles_deg=between,
+        distance_mean_A=float(lengths.mean()),
+        distance_std_A=float(lengths.std()),
+        angle_mean_deg=float(between.mean()) if between.size else math.nan,
+        angle_std_deg=float(between.std()) if between.size else math.nan,
     )

@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 from scipy import ndimage, optimize
 
 from icgd_core.analysis._checks import check_frame, check_phase, check_positions
@@ -21,6 +22,11 @@ __all__ = ["ColumnFit", "ColumnFitOptions", "find_column_guesses", "fit_columns"
 # a neighbour farther than this many widths beyond the window cannot reach it (exp(−8) ≈ 3e-4)
 _NEIGHBOUR_REACH_SIGMAS = 4.0
 _MIN_FIT_PIXELS = 9
+
+_F64 = npt.NDArray[np.float64]
+_Window = tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], _F64, _F64, bool]
+"""Row and column indices, ``y`` and ``x`` (Å) of a fit window's pixels, and whether the
+window lay wholly inside the image."""
 
 
 @dataclass(frozen=True)
@@ -41,7 +47,7 @@ class ColumnFitOptions:
     cuts the overlap bias by the tail fraction (~0.1 for MoS2); columns near the image edge
     keep the bias of their unseen neighbours."""
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         for name in ("window_radius_A", "sigma_guess_A", "max_shift_A"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -76,24 +82,26 @@ class ColumnFit:
 
 
 
-def weak_phase_rad(object_: np.ndarray) -> np.ndarray:
+def weak_phase_rad(object_: npt.ArrayLike) -> _F64:
     """Phase (rad, float64) of a complex object, referenced to its mean so it does not wrap.
 
     A reconstruction carries an arbitrary global phase; dividing by the mean's phase factor puts
     the background near zero, so a weak phase object's columns stay inside (−π, π].
     """
-    object_ = np.asarray(object_)
-    mean = np.mean(object_)
+    values = np.asarray(object_)
+    mean = np.mean(values)
     reference = mean / abs(mean) if abs(mean) > 0 else 1.0
-    return np.angle(object_ / reference).astype(np.float64)
+    phase: _F64 = np.angle(values / reference).astype(np.float64)
+    return phase
 
 
-def _gaussian(params: np.ndarray, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+def _gaussian(params: _F64, y: _F64, x: _F64) -> _F64:
     y0, x0, amplitude, sigma, background = params
-    return amplitude * np.exp(-((y - y0) ** 2 + (x - x0) ** 2) / (2 * sigma**2)) + background
+    g: _F64 = amplitude * np.exp(-((y - y0) ** 2 + (x - x0) ** 2) / (2 * sigma**2)) + background
+    return g
 
 
-def _gaussian_jacobian(params: np.ndarray, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+def _gaussian_jacobian(params: _F64, y: _F64, x: _F64) -> _F64:
     y0, x0, amplitude, sigma, _ = params
     dy, dx = y - y0, x - x0
     g = np.exp(-(dy**2 + dx**2) / (2 * sigma**2))
@@ -105,7 +113,9 @@ def _gaussian_jacobian(params: np.ndarray, y: np.ndarray, x: np.ndarray) -> np.n
     )
 
 
-def _window(guess_A, shape, pixel, origin, radius_A):
+def _window(
+    guess_A: _F64, shape: tuple[int, ...], pixel: float, origin: _F64, radius_A: float
+) -> _Window | None:
     """Pixel indices and coordinates (Å) of the circular window around ``guess_A``, clipped to
     the image, and whether it lay wholly inside; None when too few pixels remain."""
     centre = (np.asarray(guess_A) - origin) / pixel
@@ -127,7 +137,9 @@ def _window(guess_A, shape, pixel, origin, radius_A):
     return iy[inside], ix[inside], y[inside], x[inside], complete
 
 
-def _fit_one(values, y, x, guess_A, options: ColumnFitOptions):
+def _fit_one(
+    values: _F64, y: _F64, x: _F64, guess_A: _F64, options: ColumnFitOptions
+) -> _F64 | None:
     """Fitted ``(y0, x0, amplitude, sigma, background)`` or None when the fit is rejected."""
     background = float(np.min(values))
     start = np.array([guess_A[0], guess_A[1], max(float(np.max(values)) - background, 1e-6),
@@ -136,10 +148,17 @@ def _fit_one(values, y, x, guess_A, options: ColumnFitOptions):
     lower = [guess_A[0] - r, guess_A[1] - r, 0.0, 0.05 * options.sigma_guess_A, -np.inf]
     upper = [guess_A[0] + r, guess_A[1] + r, np.inf, 2.0 * r, np.inf]
     start = np.clip(start, np.nextafter(lower, np.inf), np.nextafter(upper, -np.inf))
+
+    def residuals(p: _F64) -> _F64:
+        return _gaussian(p, y, x) - values
+
+    def jacobian(p: _F64) -> _F64:
+        return _gaussian_jacobian(p, y, x)
+
     result = optimize.least_squares(
-        lambda p: _gaussian(p, y, x) - values,
+        residuals,
         start,
-        jac=lambda p: _gaussian_jacobian(p, y, x),
+        jac=jacobian,
         bounds=(lower, upper),
         method="trf",
         x_scale=np.array([0.1, 0.1, max(start[2], 1e-3), 0.1, max(start[2], 1e-3)]),
@@ -148,7 +167,7 @@ def _fit_one(values, y, x, guess_A, options: ColumnFitOptions):
         gtol=1e-12,
         max_nfev=200,
     )
-    p = result.x
+    p: _F64 = result.x
     shift = math.hypot(p[0] - guess_A[0], p[1] - guess_A[1])
     at_bound = p[3] >= 0.999 * upper[3] or p[3] <= 1.001 * lower[3]
     weak = not p[2] >= options.min_amplitude_rad
@@ -158,10 +177,10 @@ def _fit_one(values, y, x, guess_A, options: ColumnFitOptions):
 
 
 def fit_columns(
-    phase: np.ndarray,
+    phase: npt.ArrayLike,
     pixel_size_A: float,
-    origin_A,
-    guesses_A: np.ndarray,
+    origin_A: npt.ArrayLike,
+    guesses_A: npt.ArrayLike,
     *,
     options: ColumnFitOptions | None = None,
 ) -> ColumnFit:
@@ -207,7 +226,9 @@ def fit_columns(
     )
 
 
-def _neighbours(params, good, j, y, x, options: ColumnFitOptions) -> np.ndarray:
+def _neighbours(
+    params: _F64, good: npt.NDArray[np.intp], j: int, y: _F64, x: _F64, options: ColumnFitOptions
+) -> _F64:
     """Sum of the fitted Gaussians (no background) of the columns near column ``j``."""
     others = good[good != j]
     centre = params[j, :2]
@@ -220,9 +241,9 @@ def _neighbours(params, good, j, y, x, options: ColumnFitOptions) -> np.ndarray:
 
 
 def find_column_guesses(
-    phase: np.ndarray,
+    phase: npt.ArrayLike,
     pixel_size_A: float,
-    origin_A,
+    origin_A: npt.ArrayLike,
     min_separation_A: float,
     *,
     threshold_fraction: float = 0.3,

@@ -29,9 +29,11 @@ model's single-slice, periodic-window physics.
 """
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 import scipy.fft
 from numpy.lib.stride_tricks import sliding_window_view
 
@@ -52,6 +54,11 @@ __all__ = [
 _CHUNK_ELEMENTS = 1 << 17
 """Window pixels (positions × Kw²) handled at once: about 16 MiB of complex128 per array."""
 
+_F64 = npt.NDArray[np.float64]
+_C128 = npt.NDArray[np.complex128]
+_Chunk = tuple[slice, _C128, _C128 | None]
+"""Positions of a chunk, ``Ψ`` ``(m, K, K)`` and ``∂Ψ/∂f`` ``(m, 2, K, K)`` (or none)."""
+
 
 def dose_scale(probe: np.ndarray, electrons_per_position: float) -> float:
     """Counts per unit ``|Ψ|²`` when ``electrons_per_position`` electrons pass the probe.
@@ -69,7 +76,7 @@ def dose_scale(probe: np.ndarray, electrons_per_position: float) -> float:
     return float(electrons_per_position) / total
 
 
-def _detector_index(window_px: int, detector_px: int | None) -> np.ndarray | None:
+def _detector_index(window_px: int, detector_px: int | None) -> npt.NDArray[np.intp] | None:
     """Indices of the detector's frequencies in the window's FFT order (none: all of them)."""
     if detector_px is None or detector_px == window_px:
         return None
@@ -82,7 +89,13 @@ def _detector_index(window_px: int, detector_px: int | None) -> np.ndarray | Non
                   window_px)
 
 
-def _checked(object_, probe, positions_A, object_origin_A, pixel_size_A):
+def _checked(
+    object_: npt.ArrayLike,
+    probe: npt.ArrayLike,
+    positions_A: npt.ArrayLike,
+    object_origin_A: npt.ArrayLike,
+    pixel_size_A: float,
+) -> tuple[np.ndarray, np.ndarray, _F64, npt.NDArray[np.int64], _F64, float]:
     obj = np.asarray(object_)
     p = np.asarray(probe)
     if obj.ndim != 2:
@@ -112,13 +125,20 @@ def _checked(object_, probe, positions_A, object_origin_A, pixel_size_A):
     return obj, p, positions, starts, c - whole, pixel
 
 
-def _chunks(n: int, window_px: int):
+def _chunks(n: int, window_px: int) -> Iterator[slice]:
     step = max(1, _CHUNK_ELEMENTS // (window_px * window_px))
     for first in range(0, n, step):
         yield slice(first, min(n, first + step))
 
 
-def _waves(obj, probe_hat, starts, fractions, *, derivatives: bool):
+def _waves(
+    obj: _C128,
+    probe_hat: _C128,
+    starts: npt.NDArray[np.int64],
+    fractions: _F64,
+    *,
+    derivatives: bool,
+) -> tuple[_C128, _C128 | None]:
     """``Ψ`` (n, Kw, Kw) and, when asked, ``∂Ψ/∂f`` (n, 2, Kw, Kw) per pixel of shift."""
     k = probe_hat.shape[0]
     freq = np.fft.fftfreq(k)
@@ -133,11 +153,11 @@ def _waves(obj, probe_hat, starts, fractions, *, derivatives: bool):
         stack = shifted[:, None]
     patches = sliding_window_view(obj, (k, k))[starts[:, 0], starts[:, 1]]
     exit_waves = scipy.fft.ifft2(stack, norm="ortho") * patches[:, None]
-    waves = scipy.fft.fft2(exit_waves, norm="ortho")
+    waves: _C128 = scipy.fft.fft2(exit_waves, norm="ortho")
     return waves[:, 0], (waves[:, 1:] if derivatives else None)
 
 
-def _restrict(a: np.ndarray, index: np.ndarray | None) -> np.ndarray:
+def _restrict(a: _C128, index: npt.NDArray[np.intp] | None) -> _C128:
     return a if index is None else a[..., index[:, None], index[None, :]]
 
 
@@ -176,12 +196,23 @@ def counts_and_derivatives(
 
     Arguments as :func:`expected_counts`; the derivative is exact for the band-limited model.
     """
-    return _evaluate(object_, probe, positions_A, object_origin_A, pixel_size_A,
-                     dose_scale=dose_scale, detector_px=detector_px, derivatives=True)
+    counts, slopes = _evaluate(object_, probe, positions_A, object_origin_A, pixel_size_A,
+                               dose_scale=dose_scale, detector_px=detector_px, derivatives=True)
+    assert slopes is not None  # computed: derivatives=True
+    return counts, slopes
 
 
-def _evaluate(object_, probe, positions_A, object_origin_A, pixel_size_A, *, dose_scale,
-              detector_px, derivatives):
+def _evaluate(
+    object_: npt.ArrayLike,
+    probe: npt.ArrayLike,
+    positions_A: npt.ArrayLike,
+    object_origin_A: npt.ArrayLike,
+    pixel_size_A: float,
+    *,
+    dose_scale: float,
+    detector_px: int | None,
+    derivatives: bool,
+) -> tuple[_F64, _F64 | None]:
     n, k, pixel, scale, parts = _detector_waves(
         object_, probe, positions_A, object_origin_A, pixel_size_A, dose_scale=dose_scale,
         detector_px=detector_px, derivatives=derivatives)
@@ -189,13 +220,22 @@ def _evaluate(object_, probe, positions_A, object_origin_A, pixel_size_A, *, dos
     slopes = np.empty((n, 2, k, k)) if derivatives else None
     for part, wave, dwave in parts:
         counts[part] = scale * (wave.real**2 + wave.imag**2)
-        if derivatives:
+        if slopes is not None and dwave is not None:  # both exactly when derivatives
             slopes[part] = (2.0 * scale / pixel) * np.real(np.conj(wave[:, None]) * dwave)
     return counts, slopes
 
 
-def _detector_waves(object_, probe, positions_A, object_origin_A, pixel_size_A, *, dose_scale,
-                    detector_px, derivatives):
+def _detector_waves(
+    object_: npt.ArrayLike,
+    probe: npt.ArrayLike,
+    positions_A: npt.ArrayLike,
+    object_origin_A: npt.ArrayLike,
+    pixel_size_A: float,
+    *,
+    dose_scale: float,
+    detector_px: int | None,
+    derivatives: bool,
+) -> tuple[int, int, float, float, Iterator[_Chunk]]:
     """The checked arguments and the waves on the detector's frequencies, a chunk at a time.
 
     ``(n, K, pixel, dose_scale, parts)``: every argument is checked before this returns;
@@ -209,9 +249,9 @@ def _detector_waves(object_, probe, positions_A, object_origin_A, pixel_size_A, 
     k = kw if index is None else index.size
     n = positions.shape[0]
     obj = obj.astype(np.complex128, copy=False)
-    probe_hat = scipy.fft.fft2(p.astype(np.complex128), norm="ortho")
+    probe_hat: _C128 = scipy.fft.fft2(p.astype(np.complex128), norm="ortho")
 
-    def parts():
+    def parts() -> Iterator[_Chunk]:
         for part in _chunks(n, kw):
             wave, dwave = _waves(obj, probe_hat, starts[part], fractions[part],
                                  derivatives=derivatives)
@@ -247,6 +287,7 @@ def position_fisher(
         detector_px=detector_px, derivatives=True)
     fisher = np.empty((n, 2, 2))
     for part, wave, dwave in parts:
+        assert dwave is not None  # computed: derivatives=True
         modulus = np.abs(wave)
         # g = Re(conj Ψ ∂Ψ) / |Ψ| = ∂|Ψ|: bounded by |∂Ψ|, zero where Ψ vanishes exactly.
         g = np.divide(np.real(np.conj(wave[:, None]) * dwave), modulus[:, None],
@@ -285,14 +326,14 @@ def _rms_bound(crb: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(crb, axis=1))))
 
 
-def _checked_fisher(fisher) -> np.ndarray:
+def _checked_fisher(fisher: npt.ArrayLike) -> _F64:
     f = np.asarray(fisher, dtype=np.float64)
     if f.ndim != 3 or f.shape[1:] != (2, 2) or not np.all(np.isfinite(f)):
         raise ValueError(f"fisher: need finite (N, 2, 2) matrices, got shape {f.shape}")
     return f
 
 
-def _offsets(nominal_A, centre_A, n: int) -> np.ndarray:
+def _offsets(nominal_A: npt.ArrayLike, centre_A: npt.ArrayLike | None, n: int) -> _F64:
     s = np.asarray(nominal_A, dtype=np.float64)
     if s.shape != (n, 2):
         raise ValueError(
@@ -317,7 +358,8 @@ def affine_fisher(
     jac[:, 0, 0] = jac[:, 1, 1] = s[:, 0]
     jac[:, 0, 2] = jac[:, 1, 3] = s[:, 1]
     jac[:, 0, 4] = jac[:, 1, 5] = 1.0
-    return np.einsum("nai,nab,nbj->ij", jac, f, jac)
+    info: _F64 = np.einsum("nai,nab,nbj->ij", jac, f, jac)
+    return info
 
 
 @dataclass(frozen=True)
@@ -336,7 +378,7 @@ class AffineBound:
     translation_A: tuple[float, float]
     matrix_std: np.ndarray
 
-    def as_dict(self) -> dict[str, float | list]:
+    def as_dict(self) -> dict[str, float | list[float] | list[list[float]]]:
         """Plain floats, for JSON."""
         return {"rotation_deg": self.rotation_deg, "scale_percent": self.scale_percent,
                 "translation_A": list(self.translation_A),

@@ -5,6 +5,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from icgd_core.analysis._checks import check_labels, check_positions
 
@@ -52,7 +53,7 @@ def _initial_basis(reference: np.ndarray) -> np.ndarray:
 
 
 def lattice_displacements(
-    positions_A: np.ndarray, labels, *, reference: str | None = None
+    positions_A: npt.ArrayLike, labels: npt.ArrayLike, *, reference: str | None = None
 ) -> LatticeFit:
     """Fit ``r = origin + n·basis + offset[species]`` to all columns; return the departures.
 
@@ -77,7 +78,7 @@ def lattice_displacements(
                          f"{len(species)} species, got {len(positions)}")
     basis = _initial_basis(positions[ref])
     origin = positions[np.flatnonzero(ref)[0]]
-    offsets = {reference: np.zeros(2)}
+    offsets: dict[str, np.ndarray] = {reference: np.zeros(2)}
     for _ in range(2):
         frac = np.linalg.solve(basis.T, (positions - origin).T).T
         shift = np.zeros_like(frac)

@@ -26,8 +26,10 @@ Positions are ``(y, x)`` Å in the frame of ``origin_A``, the position of image 
 
 import math
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from icgd_core._arrays import readonly
 from icgd_core.analysis._checks import check_frame, check_phase, check_positions
@@ -57,7 +59,7 @@ class PrecisionOptions:
     region_hi_A: tuple[float, float] | None = None
     """Upper ``(y, x)`` corner of the analysed box; none = the whole image."""
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         for name in ("min_separation_A", "max_bond_A"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -72,8 +74,9 @@ class PrecisionOptions:
         if (self.region_lo_A is None) != (self.region_hi_A is None):
             raise ValueError("PrecisionOptions.region_lo_A and region_hi_A must be given "
                              "together (or neither)")
-        if self.region_lo_A is not None and not all(
-            lo < hi for lo, hi in zip(self.region_lo_A, self.region_hi_A, strict=True)
+        lo_A, hi_A = self.region_lo_A, self.region_hi_A
+        if lo_A is not None and hi_A is not None and not all(
+            lo < hi for lo, hi in zip(lo_A, hi_A, strict=True)
         ):
             raise ValueError(f"PrecisionOptions.region_lo_A {self.region_lo_A} must be below "
                              f"region_hi_A {self.region_hi_A} on both axes")
@@ -108,9 +111,9 @@ class PrecisionReport:
     distances_A: np.ndarray
     angles_deg: np.ndarray
 
-    def as_dict(self, *, include_arrays: bool = False) -> dict:
+    def as_dict(self, *, include_arrays: bool = False) -> dict[str, Any]:
         """The numbers as JSON-ready Python types; arrays as lists when asked."""
-        out = {}
+        out: dict[str, Any] = {}
         for key, value in asdict(self).items():
             if isinstance(value, np.ndarray):
                 if include_arrays:
@@ -126,11 +129,11 @@ class PrecisionReport:
 
 
 def precision_analysis(
-    phase: np.ndarray,
+    phase: npt.ArrayLike,
     pixel_size_A: float,
-    origin_A,
+    origin_A: npt.ArrayLike,
     *,
-    guesses_A: np.ndarray | None = None,
+    guesses_A: npt.ArrayLike | None = None,
     options: PrecisionOptions | None = None,
 ) -> PrecisionReport:
     """Find, fit and classify the columns of ``phase`` (rad); measure bonds and lattice order.
@@ -167,7 +170,7 @@ def precision_analysis(
     lattice = lattice_displacements(positions, labels, reference=options.pair[0])
     names, counts = np.unique(labels, return_counts=True)
     return PrecisionReport(
-        pair=tuple(options.pair),
+        pair=(options.pair[0], options.pair[1]),
         n_columns=n_ok,
         n_flagged=int(inside.sum()) - n_ok,
         species_counts=tuple((str(s), int(c)) for s, c in zip(names, counts, strict=True)),
@@ -178,7 +181,10 @@ def precision_analysis(
         angle_mean_deg=bonds.angle_mean_deg,
         angle_std_deg=bonds.angle_std_deg,
         displacement_rms_pm=100.0 * lattice.rms_A,
-        lattice_basis_A=tuple(tuple(float(v) for v in row) for row in lattice.basis_A),
+        lattice_basis_A=(
+            (float(lattice.basis_A[0, 0]), float(lattice.basis_A[0, 1])),
+            (float(lattice.basis_A[1, 0]), float(lattice.basis_A[1, 1])),
+        ),
         positions_A=readonly(positions, copy=True),
         labels=readonly(labels, copy=True),
         amplitudes_rad=readonly(amplitudes, copy=True),

@@ -119,7 +119,9 @@ _MIN_SIGNIFICANCE = 3.0
 _DEFAULT_SEED = 20230711
 
 
-def _fit(com: np.ndarray, jacobian_fit: InverseAffineFit, method: CalibrationMethod):
+def _fit(
+    com: np.ndarray, jacobian_fit: InverseAffineFit, method: CalibrationMethod
+) -> InverseAffineFit:
     """The fit of ``method``; the Jacobian one is always made (the bootstrap resamples it)."""
     if method is CalibrationMethod.JACOBIAN:
         return jacobian_fit
@@ -165,7 +167,7 @@ def _raster_matrix(positions_A: np.ndarray, ny: int, nx: int, scan_step_A: float
             f"positions_nominal_A: not an affine raster of scan_shape {(ny, nx)} in row-major "
             f"order (RMS misfit {misfit:.3g} Å); pass the nominal raster positions"
         )
-    raster = coef[:2]
+    raster: np.ndarray = coef[:2]
     fast = float(np.linalg.norm(raster[1]))
     if abs(fast - scan_step_A) > 1e-2 * scan_step_A:
         raise CalibrationError(
@@ -209,7 +211,8 @@ def _index_affine(inverse: np.ndarray, transposed: bool, scan_step_A: float) -> 
     a_idx = np.linalg.inv(inverse)
     if transposed:
         a_idx = _SWAP @ a_idx
-    return a_idx * (scan_step_A / np.linalg.norm(a_idx[:, 1]))
+    scaled: np.ndarray = a_idx * (scan_step_A / np.linalg.norm(a_idx[:, 1]))
+    return scaled
 
 
 def _decide(
@@ -458,7 +461,8 @@ def apply_to_positions(
         raise ValueError(f"positions_nominal_A: expected (N, 2), got shape {positions.shape}")
     if centre.shape != (2,):
         raise ValueError(f"centre_A: expected (y, x), got shape {centre.shape}")
-    return centre + (positions - centre) @ result.applied_matrix
+    calibrated: np.ndarray = centre + (positions - centre) @ result.applied_matrix
+    return calibrated
 
 
 def apply_to_patterns(patterns: np.ndarray, result: CalibrationResult) -> np.ndarray:

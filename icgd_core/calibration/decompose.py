@@ -37,6 +37,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 import scipy.optimize
 
 __all__ = ["AffineParameters", "compose_affine", "decompose_affine", "fit_affine_parameters"]
@@ -71,14 +72,15 @@ class AffineParameters:
         }
 
 
-def compose_affine(params: AffineParameters) -> np.ndarray:
+def compose_affine(params: AffineParameters) -> npt.NDArray[np.float64]:
     """``M = A1 A2 A3 A4`` (2×2 float64) from the parameters."""
     theta = math.radians(params.rotation_deg)
     a1 = params.scale * np.eye(2)
     a2 = np.diag([1.0 + params.asymmetry / 2.0, 1.0 - params.asymmetry / 2.0])
     a3 = np.array([[math.cos(theta), math.sin(theta)], [-math.sin(theta), math.cos(theta)]])
     a4 = np.array([[1.0, 0.0], [math.tan(math.radians(params.shear_deg)), 1.0]])
-    return a1 @ a2 @ a3 @ a4
+    matrix: npt.NDArray[np.float64] = a1 @ a2 @ a3 @ a4
+    return matrix
 
 
 def decompose_affine(matrix: np.ndarray) -> AffineParameters:

@@ -112,15 +112,20 @@ def fit_lattice_waves(com: np.ndarray, q_start: np.ndarray) -> LatticeWaves:
     def weighted_design(q_flat: np.ndarray) -> np.ndarray:
         phase = 2.0 * np.pi * u @ q_flat.reshape(-1, 2).T
         design = np.concatenate([np.ones((u.shape[0], 1)), np.cos(phase), np.sin(phase)], axis=1)
-        return w[:, None] * design
+        weighted: np.ndarray = w[:, None] * design
+        return weighted
 
     def amplitudes_for(design: np.ndarray) -> np.ndarray:
         # Normal equations: the windowed waves are nearly orthogonal (peaks ≥ 2 pixels apart).
-        return scipy.linalg.solve(design.T @ design, design.T @ target, assume_a="pos")
+        amplitudes: np.ndarray = scipy.linalg.solve(
+            design.T @ design, design.T @ target, assume_a="pos"
+        )
+        return amplitudes
 
     def residual(q_flat: np.ndarray) -> np.ndarray:
         design = weighted_design(q_flat)
-        return (target - design @ amplitudes_for(design)).ravel()
+        misfit: np.ndarray = (target - design @ amplitudes_for(design)).ravel()
+        return misfit
 
     q0 = np.asarray(q_start, dtype=np.float64).ravel()
     fit = scipy.optimize.least_squares(

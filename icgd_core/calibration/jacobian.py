@@ -196,7 +196,8 @@ def _weighted_median(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
     lo = np.argmax(cum > ((total - 1) // 2)[:, None], axis=1)
     hi = np.argmax(cum > (total // 2)[:, None], axis=1)
     rows = np.arange(values.shape[0])
-    return 0.5 * (v[rows, lo] + v[rows, hi])
+    medians: np.ndarray = 0.5 * (v[rows, lo] + v[rows, hi])
+    return medians
 
 
 def robust_null_vectors(

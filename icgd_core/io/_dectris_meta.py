@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -12,6 +14,9 @@ from icgd_core.config import AxisOrder
 from icgd_core.io._hdf5_meta import as_number, small_attr
 from icgd_core.io._hdf5_vet import h5py_module, vetted_object
 from icgd_core.io.errors import DatasetError
+
+if TYPE_CHECKING:  # h5py ships no type information: these name what is passed, for readers
+    import h5py
 
 __all__ = ["declared_scan_shape", "describe_master", "energy_from_wavelength_eV"]
 
@@ -26,7 +31,25 @@ _DETECTOR = "/entry/instrument/detector"
 _SPECIFIC = f"{_DETECTOR}/detectorSpecific"
 
 
-def _scalar(f, name: str, path: str):
+class _Link(Protocol):
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def file_name(self) -> str | None: ...
+
+
+class _DataPart(Protocol):
+    """What :func:`describe_master` reads of one data file of the master."""
+
+    @property
+    def link(self) -> _Link: ...
+
+    @property
+    def n_frames(self) -> int: ...
+
+
+def _scalar(f: h5py.File, name: str, path: str) -> tuple[object, str | None]:
     """``(value, units)`` of the small dataset at ``name`` of the master (text decoded), or
     ``(None, None)`` when absent or not a setting."""
     h5py = h5py_module()
@@ -39,25 +62,28 @@ def _scalar(f, name: str, path: str):
     if not isinstance(obj, h5py.Dataset) or math.prod(obj.shape or ()) > _MAX_SCALAR_VALUES:
         return None, None
     try:
-        value = obj[()]
+        raw: object = obj[()]
     except Exception:
         return None, None
-    if isinstance(value, bytes):
-        value = value.decode("utf-8", "replace")
-    elif isinstance(value, np.ndarray):
-        if value.dtype.kind in "SO":
-            value = [v.decode("utf-8", "replace") if isinstance(v, bytes) else v
-                     for v in value.ravel()]  # fmt: skip
-            value = value[0] if len(value) == 1 else value
+    value: object = raw
+    if isinstance(raw, bytes):
+        value = raw.decode("utf-8", "replace")
+    elif isinstance(raw, np.ndarray):
+        if raw.dtype.kind in "SO":
+            texts = [v.decode("utf-8", "replace") if isinstance(v, bytes) else v
+                     for v in raw.ravel()]  # fmt: skip
+            value = texts[0] if len(texts) == 1 else texts
         else:
-            value = value.item() if value.size == 1 else value.tolist()
-    elif isinstance(value, np.generic):
-        value = value.item()
+            value = raw.item() if raw.size == 1 else raw.tolist()
+    elif isinstance(raw, np.generic):
+        value = raw.item()
     units = small_attr(obj, "units")
     return value, units if isinstance(units, str) else None
 
 
-def _in_unit(value, units: str | None, table: dict[str, float], default: str) -> float | None:
+def _in_unit(
+    value: object, units: str | None, table: dict[str, float], default: str
+) -> float | None:
     number = as_number(value)
     if number is None:
         return None
@@ -71,14 +97,14 @@ def energy_from_wavelength_eV(wavelength_A: float) -> float:
     return math.sqrt(_MC2_EV**2 + pc**2) - _MC2_EV
 
 
-def _int(f, name: str, path: str) -> int | None:
+def _int(f: h5py.File, name: str, path: str) -> int | None:
     value, _ = _scalar(f, name, path)
     if isinstance(value, bool) or not isinstance(value, int | float):
         return None
     return int(value) if math.isfinite(value) and value == int(value) else None
 
 
-def declared_scan_shape(f, path: str, n_frames: int) -> tuple[int, int] | None:
+def declared_scan_shape(f: h5py.File, path: str, n_frames: int) -> tuple[int, int] | None:
     """``(ntrigger, nimages)`` when the master declares one trigger per scan row."""
     ntrigger = _int(f, f"{_SPECIFIC}/ntrigger", path)
     nimages = _int(f, f"{_SPECIFIC}/nimages", path)
@@ -87,11 +113,11 @@ def declared_scan_shape(f, path: str, n_frames: int) -> tuple[int, int] | None:
     return None
 
 
-def describe_master(f, path: str, parts: list) -> dict:
+def describe_master(f: h5py.File, path: str, parts: Sequence[_DataPart]) -> dict[str, Any]:
     """What a DECTRIS master says about the acquisition; ``parts``: its data files (each with
     ``link`` and ``n_frames``)."""
-    found: dict = {}
-    header: dict = {}
+    found: dict[str, Any] = {}
+    header: dict[str, Any] = {}
     for key, name in (
         ("incident_wavelength", "/entry/instrument/beam/incident_wavelength"),
         ("description", f"{_DETECTOR}/description"),

@@ -1,11 +1,15 @@
 """What an HDF5/EMD file's metadata say, read without touching the frames: the axis order
 (Velox JSON, EMD 1.0 ``dimN``, HDF5 dimension labels) and the acquisition settings."""
 
+from __future__ import annotations
+
 import json
 import math
 import re
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 
 from icgd_core.config import AxisOrder
 from icgd_core.io._attrs import ATTR_ALIASES, TEXT_ATTRS
@@ -15,6 +19,12 @@ from icgd_core.io.layout import (
     classify_axis,
     hint_from_axis_names,
 )
+
+if TYPE_CHECKING:  # h5py ships no type information: these name what is passed, for readers
+    import h5py
+
+_Dim = tuple[str | None, str | None, npt.NDArray[np.float64] | None]
+"""``(name, units, coordinates)`` of one EMD 1.0 ``dimN``."""
 
 __all__ = ["as_number", "describe_hdf5", "layout_hint", "small_attr"]
 
@@ -28,7 +38,7 @@ _INV_LENGTH_INVA = {"1/a": 1.0, "1/å": 1.0, "a^-1": 1.0, "1/nm": 0.1, "nm^-1": 
                     "1/m": 1e-10, "1/pm": 100.0}  # fmt: skip
 
 
-def small_attr(obj, name: str):
+def small_attr(obj: h5py.Group | h5py.Dataset, name: str) -> object:
     """Attribute ``name`` of ``obj`` when present and small (a setting, not an array), as a
     Python value (text decoded); none otherwise."""
     try:
@@ -36,7 +46,7 @@ def small_attr(obj, name: str):
             return None
         if math.prod(obj.attrs.get_id(name).shape or ()) > _MAX_ATTR_VALUES:
             return None
-        value = obj.attrs[name]
+        value: object = obj.attrs[name]
     except Exception:  # an unreadable attribute (odd type, corrupt heap) says nothing
         return None
     if isinstance(value, bytes):
@@ -49,13 +59,13 @@ def small_attr(obj, name: str):
     return value.item() if isinstance(value, np.generic) else value
 
 
-def _text(value) -> str | None:
+def _text(value: object) -> str | None:
     if isinstance(value, list) and len(value) == 1:
         value = value[0]
     return value if isinstance(value, str) else None
 
 
-def _velox_metadata(f, obj, path: str) -> dict | None:
+def _velox_metadata(f: h5py.File, obj: h5py.Dataset, path: str) -> dict[str, Any] | None:
     """The JSON of a Velox ``/Data/Image/<id>/Metadata`` (first frame's column), or none."""
     if not _VELOX_DATA.match(obj.name or ""):
         return None
@@ -73,7 +83,7 @@ def _velox_metadata(f, obj, path: str) -> dict | None:
     return parsed if isinstance(parsed, dict) else None
 
 
-def _emd_dims(f, obj, path: str) -> list | None:
+def _emd_dims(f: h5py.File, obj: h5py.Dataset, path: str) -> list[_Dim] | None:
     """``[(name, units, coordinates | None)]`` of an EMD 1.0 group's ``dim1..dimN`` (the group
     holding the dataset has ``emd_group_type = 1``), or none when it is no EMD group."""
     h5py = h5py_module()
@@ -81,7 +91,7 @@ def _emd_dims(f, obj, path: str) -> list | None:
     parent = vetted_object(f, parent_name, path)
     if parent is None or small_attr(parent, "emd_group_type") != 1:
         return None
-    dims = []
+    dims: list[_Dim] = []
     for k in range(1, obj.ndim + 1):
         dim = vetted_object(f, f"{parent_name.rstrip('/')}/dim{k}", path)
         if not isinstance(dim, h5py.Dataset):
@@ -94,7 +104,7 @@ def _emd_dims(f, obj, path: str) -> list | None:
     return dims
 
 
-def layout_hint(f, obj, path: str) -> LayoutHint | None:
+def layout_hint(f: h5py.File, obj: h5py.Dataset, path: str) -> LayoutHint | None:
     """What the file's metadata says about the axis order of ``obj``: Velox EMD (frames last),
     EMD 1.0 ``dimN`` names and units, or HDF5 dimension labels; none when nothing."""
     shape = tuple(int(n) for n in obj.shape)
@@ -139,7 +149,7 @@ def layout_hint(f, obj, path: str) -> LayoutHint | None:
     return None
 
 
-def as_number(value) -> float | None:
+def as_number(value: object) -> float | None:
     if isinstance(value, list) and len(value) == 1:
         value = value[0]
     if isinstance(value, str):
@@ -157,12 +167,14 @@ def _unit_factor(units: str | None, table: dict[str, float]) -> float | None:
     return table.get(u)
 
 
-def describe_hdf5(f, obj, path: str, hint: LayoutHint | None) -> dict:
+def describe_hdf5(
+    f: h5py.File, obj: h5py.Dataset, path: str, hint: LayoutHint | None
+) -> dict[str, Any]:
     """The acquisition metadata an HDF5/EMD file carries (attributes of the root, the
     dataset's group and the dataset; Velox JSON; EMD dims), read without touching the frames."""
     h5py = h5py_module()
-    found: dict = {}
-    header: dict = {}
+    found: dict[str, Any] = {}
+    header: dict[str, Any] = {}
     parent = vetted_object(f, obj.name.rsplit("/", 1)[0] or "/", path)
     for holder in (f, parent, obj):
         if not isinstance(holder, h5py.Group | h5py.Dataset):
@@ -172,9 +184,9 @@ def describe_hdf5(f, obj, path: str, hint: LayoutHint | None) -> dict:
             if value is not None:
                 found[key] = value * factor
         for name, key in TEXT_ATTRS.items():
-            value = _text(small_attr(holder, name))
-            if value:
-                found[key] = value
+            text = _text(small_attr(holder, name))
+            if text:
+                found[key] = text
     velox = _velox_metadata(f, obj, path)
     if velox is not None:
         optics = velox.get("Optics") or {}

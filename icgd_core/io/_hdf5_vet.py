@@ -2,12 +2,20 @@
 (external links, external raw storage, virtual datasets are refused), declared sizes the file
 does not hold are refused, and compression filters that are not installed are named."""
 
+from __future__ import annotations
+
 import contextlib
+import importlib
 import math
 import os
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 from icgd_core.io._source import BOMB_MIN_BYTES, MAX_COMPRESSION_RATIO, human_bytes
 from icgd_core.io.errors import DatasetError
+
+if TYPE_CHECKING:  # h5py ships no type information: these name what is passed, for readers
+    import h5py
 
 __all__ = [
     "check_filters",
@@ -23,9 +31,9 @@ __all__ = [
 _MAX_SOFT_LINKS = 16  # HDF5's own default limit on link traversals (H5L_NUM_LINKS)
 
 
-def h5py_module():
+def h5py_module() -> ModuleType:
     """h5py, with the compression filters of hdf5plugin registered when installed."""
-    import h5py
+    h5py = importlib.import_module("h5py")  # a module, not the untyped package's Any
 
     # compression filters (bitshuffle, LZ4, Blosc, ...): hdf5plugin is a core dependency, but a
     # missing one is named by the filter checks rather than failing here
@@ -43,13 +51,13 @@ def outside_error(path: str, name: str, what: str) -> DatasetError:
     )
 
 
-def _is_group(f, hard_path: str) -> bool:
+def _is_group(f: h5py.File, hard_path: str) -> bool:
     """Whether the object at a path of hard links is a group (without opening it)."""
     h5py = h5py_module()
-    return h5py.h5o.get_info(f.id, hard_path.encode()).type == h5py.h5o.TYPE_GROUP
+    return bool(h5py.h5o.get_info(f.id, hard_path.encode()).type == h5py.h5o.TYPE_GROUP)
 
 
-def _resolve(f, name: str, path: str) -> str | None:
+def _resolve(f: h5py.File, name: str, path: str) -> str | None:
     """The hard-link path of ``name`` after following its soft links; none when absent.
 
     Every component of the path, and of every soft link's target, is looked at as a link:
@@ -94,7 +102,7 @@ def _resolve(f, name: str, path: str) -> str | None:
     return "/" + "/".join(done)
 
 
-def check_stored_size(dset, name: str, path: str) -> None:
+def check_stored_size(dset: h5py.Dataset, name: str, path: str) -> None:
     """Refuse declared data the file does not hold: unwritten chunks, or a compression bomb."""
     h5py = h5py_module()
     logical = math.prod(dset.shape or ()) * dset.dtype.itemsize
@@ -131,7 +139,7 @@ def check_stored_size(dset, name: str, path: str) -> None:
         )
 
 
-def guarded_dapl(path: str):
+def guarded_dapl(path: str) -> h5py.h5p.PropDAID:
     """Dataset access that points HDF5's external-file and virtual-source prefixes at a
     directory that cannot exist (below the file itself), so a relative external name that a
     check missed resolves to nothing. Absolute names ignore the prefix: the checks refuse them.
@@ -144,7 +152,9 @@ def guarded_dapl(path: str):
     return dapl
 
 
-def vetted_object(f, name: str, path: str, *, check_storage: bool = True):
+def vetted_object(
+    f: h5py.File, name: str, path: str, *, check_storage: bool = True
+) -> h5py.Group | h5py.Dataset | None:
     """The object at ``name`` in the open file ``f`` (none when absent), after refusing
     anything that would make HDF5 read outside the file: an external link on the path, a
     dataset with external raw storage or a virtual dataset; and (``check_storage``, which the
@@ -183,11 +193,11 @@ _FILTER_NAMES = {
 }  # fmt: skip
 
 
-def missing_filters(dset) -> list[tuple[int, str]]:
+def missing_filters(dset: h5py.Dataset) -> list[tuple[int, str]]:
     """``(id, name)`` of each filter in ``dset``'s pipeline that this HDF5 cannot apply."""
     h5py = h5py_module()
     plist = dset.id.get_create_plist()
-    missing = []
+    missing: list[tuple[int, str]] = []
     for i in range(plist.get_nfilters()):
         code, _, _, raw_name = plist.get_filter(i)
         if h5py.h5z.filter_avail(code):
@@ -210,7 +220,7 @@ def _filter_message(path: str, name: str, missing: list[tuple[int, str]]) -> str
     )
 
 
-def filter_error(dset, name: str, path: str) -> DatasetError | None:
+def filter_error(dset: h5py.Dataset, name: str, path: str) -> DatasetError | None:
     """The :class:`DatasetError` naming the filters of ``dset`` that are not installed, or none
     when every filter is (the error was something else)."""
     try:
@@ -222,7 +232,7 @@ def filter_error(dset, name: str, path: str) -> DatasetError | None:
     return DatasetError(_filter_message(path, name, missing), path=path, dataset=name)
 
 
-def check_filters(dset, name: str, path: str) -> None:
+def check_filters(dset: h5py.Dataset, name: str, path: str) -> None:
     """Refuse, before reading a frame, a dataset compressed with a filter not installed here."""
     error = filter_error(dset, name, path)
     if error is not None:

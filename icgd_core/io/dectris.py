@@ -30,10 +30,14 @@ from __future__ import annotations
 
 import os
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING, TypeAlias
 
 import numpy as np
+import numpy.typing as npt
 
 from icgd_core.config import AxisOrder, DataConfig, DataFormat
 from icgd_core.io._dectris_meta import (
@@ -47,6 +51,11 @@ from icgd_core.io._source import FrameSource
 from icgd_core.io.errors import DatasetError
 from icgd_core.io.hdf5 import HDF5_SIGNATURE, filter_error, open_file, reads_dectris_master
 from icgd_core.io.layout import resolve_axis_order
+
+if TYPE_CHECKING:  # h5py ships no type information: these name what is passed, for readers
+    import h5py
+
+    _H5Dataset: TypeAlias = h5py.Dataset  # for functions whose own `h5py` is the module at run time
 
 __all__ = [
     "DATA_LINK",
@@ -93,11 +102,11 @@ class MasterLink:
     """The dataset in that file (``/entry/data/data``), or the link's path in the master."""
 
 
-def _h5py():
+def _h5py() -> ModuleType:
     return h5py_module()
 
 
-def is_master(f) -> bool:
+def is_master(f: h5py.File) -> bool:
     """Whether the open HDF5 file ``f`` is a DECTRIS master: ``/entry/data`` is a group (by hard
     links) holding at least one ``data_00000N`` link."""
     h5py = _h5py()
@@ -122,7 +131,7 @@ def _refuse_link(path: str, link: str, target: str, why: str) -> DatasetError:
     )
 
 
-def _links(f, path: str) -> list[MasterLink]:
+def _links(f: h5py.File, path: str) -> list[MasterLink]:
     h5py = _h5py()
     group = f[MASTER_DATA_GROUP]
     if len(group) > _MAX_DATA_FILES:
@@ -217,14 +226,18 @@ class _Part:
     file: Path | None
     n_frames: int
     frame_shape: tuple[int, int]
-    dtype: np.dtype
+    dtype: np.dtype[np.generic]
 
 
 def _where(part_file: Path | None, master: str) -> str:
     return master if part_file is None else str(part_file)
 
 
-def _open_part(f, master: str, link: MasterLink):
+_Opened = tuple["h5py.Group | h5py.Dataset | None", Callable[[], None], Path | None]
+"""``(object, closer, data file)`` of one link; no file when it lies in the master."""
+
+
+def _open_part(f: h5py.File, master: str, link: MasterLink) -> _Opened:
     """``(dataset, closer)`` of one link: the dataset in its data file (opened here, vetted like
     an upload) or in the master itself."""
     h5py = _h5py()
@@ -249,7 +262,9 @@ def _open_part(f, master: str, link: MasterLink):
         raise
 
 
-def _describe_part(f, master: str, link: MasterLink) -> tuple[_Part, tuple[int, int] | None]:
+def _describe_part(
+    f: h5py.File, master: str, link: MasterLink
+) -> tuple[_Part, tuple[int, int] | None]:
     h5py = _h5py()
     obj, close, file = _open_part(f, master, link)
     try:
@@ -275,7 +290,7 @@ def _describe_part(f, master: str, link: MasterLink) -> tuple[_Part, tuple[int, 
         close()
 
 
-def _image_numbers(obj) -> tuple[int, int] | None:
+def _image_numbers(obj: h5py.Dataset) -> tuple[int, int] | None:
     low = as_number(small_attr(obj, "image_nr_low"))
     high = as_number(small_attr(obj, "image_nr_high"))
     if low is None or high is None:
@@ -283,7 +298,7 @@ def _image_numbers(obj) -> tuple[int, int] | None:
     return int(low), int(high)
 
 
-def _parts(f, master: str) -> list[_Part]:
+def _parts(f: h5py.File, master: str) -> list[_Part]:
     links = _links(f, master)
     if not links:
         raise DatasetError(
@@ -324,7 +339,9 @@ def _parts(f, master: str) -> list[_Part]:
     return parts
 
 
-def open_dectris(path: str, data: DataConfig, f, close_master) -> FrameSource:
+def open_dectris(
+    path: str, data: DataConfig, f: h5py.File, close_master: Callable[[], None]
+) -> FrameSource:
     """The frames of the DECTRIS master ``path`` (already open as ``f``), concatenated over its
     data files; ``close_master`` releases ``f``."""
     h5py = _h5py()
@@ -348,14 +365,14 @@ def open_dectris(path: str, data: DataConfig, f, close_master) -> FrameSource:
         dataset=MASTER_DATA_GROUP,
         fixed=AxisOrder.FRAMES_FIRST,
     )
-    cache: dict[int, tuple] = {}
+    cache: dict[int, _Opened] = {}
 
     def drop_cache() -> None:
         for _, close, _ in cache.values():
             close()
         cache.clear()
 
-    def part_dataset(k: int):
+    def part_dataset(k: int) -> tuple[_H5Dataset, Path | None]:
         if k not in cache:
             drop_cache()  # one data file open at a time, vetted again at each opening
             obj, close, file = _open_part(f, path, parts[k].link)
@@ -374,7 +391,7 @@ def open_dectris(path: str, data: DataConfig, f, close_master) -> FrameSource:
             cache[k] = (obj, close, file)
         return cache[k][0], cache[k][2]
 
-    def read_frames(start: int, stop: int) -> np.ndarray:
+    def read_frames(start: int, stop: int) -> npt.NDArray[np.generic]:
         out = np.empty((max(0, stop - start), ky, kx), dtype=parts[0].dtype)
         k = int(np.searchsorted(starts, start, side="right")) - 1
         pos = start
@@ -404,7 +421,7 @@ def open_dectris(path: str, data: DataConfig, f, close_master) -> FrameSource:
         close_master()
 
     size = os.path.getsize(path) + sum(
-        os.path.getsize(p.file) for p in {p.file: p for p in parts if p.file}.values()
+        os.path.getsize(file) for file in {p.file for p in parts if p.file is not None}
     )
     return FrameSource(
         format=DataFormat.HDF5,

@@ -30,7 +30,7 @@ import math
 import os
 import struct
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -83,7 +83,7 @@ def looks_like_dm(head: bytes) -> bool:
 class _Parser:
     """Walks the tag tree of one open file; every read is bounded by the file's size."""
 
-    def __init__(self, fh, size: int, path: str):
+    def __init__(self, fh: BinaryIO, size: int, path: str) -> None:
         self.fh, self.size, self.path = fh, size, path
         self.tags = self.version = 0
         head = self._read(16, "the DM header")
@@ -182,10 +182,11 @@ class _Parser:
         return np.frombuffer(self._read(count * dtype.itemsize, "a tag value"), dtype=dtype)
 
     def _scalar(self, code: str) -> int | float:
-        value = self._values(code, 1)[0]
+        value: np.generic = self._values(code, 1)[0]
         if value.dtype == np.float32:  # its shortest decimal (0.8, not 0.800000011920929)
             return float(str(value))
-        return value.item()
+        item: int | float = value.item()
+        return item
 
     def _skip(self, n: int, what: str) -> None:
         at = self.fh.tell()
@@ -195,7 +196,7 @@ class _Parser:
         return None
 
 
-def parse_dm_tags(fh, size: int, path: str) -> tuple[int, str, dict[str, Any]]:
+def parse_dm_tags(fh: BinaryIO, size: int, path: str) -> tuple[int, str, dict[str, Any]]:
     """``(version, byte order '<' | '>', root group)`` of the DM3/DM4 file open as ``fh``
     (``size`` bytes). Groups are dicts (unnamed tags keyed ``[i]``), numbers Python values,
     small arrays NumPy arrays, large arrays :class:`DmArray` (never read)."""
@@ -203,14 +204,14 @@ def parse_dm_tags(fh, size: int, path: str) -> tuple[int, str, dict[str, Any]]:
     return parser.version, parser.endian, parser.group(0)
 
 
-def _text(value) -> str | None:
+def _text(value: object) -> str | None:
     """A DM text tag (an array of UTF-16 code units) as a string."""
     if isinstance(value, np.ndarray) and value.dtype.kind in "ui" and value.ndim == 1:
         return "".join(chr(int(c)) for c in value if 0 < int(c) < 0x110000).strip()
     return None
 
 
-def _number(value) -> float | None:
+def _number(value: object) -> float | None:
     if isinstance(value, list) and len(value) == 1:
         value = value[0]
     if isinstance(value, bool) or not isinstance(value, int | float):
@@ -227,10 +228,10 @@ class _Image:
     dtype: np.dtype
     calibrations: list[tuple[float | None, str | None]]
     """(scale, units) per entry of ``dims``."""
-    tags: dict
+    tags: dict[str, Any]
 
 
-def _images(root: dict, path: str, endian: str) -> list[_Image]:
+def _images(root: dict[str, Any], path: str, endian: str) -> list[_Image]:
     images = []
     for index, (_, image) in enumerate((root.get("ImageList") or {}).items()):
         data = image.get("ImageData") if isinstance(image, dict) else None
@@ -291,7 +292,7 @@ def _hint(image: _Image) -> LayoutHint:
     return LayoutHint(AxisOrder.FRAMES_FIRST, "DM 3D image: a stack of frames")
 
 
-def _tag(tags: dict, *names: str):
+def _tag(tags: dict[str, Any], *names: str) -> object:
     node: Any = tags
     for name in names:
         if not isinstance(node, dict) or name not in node:
@@ -304,7 +305,7 @@ _LENGTH_A = {"nm": 10.0, "µm": 1e4, "um": 1e4, "å": 1.0, "a": 1.0, "pm": 0.01}
 _INV_A = {"1/nm": 0.1, "1/å": 1.0, "1/a": 1.0, "1/pm": 100.0}
 
 
-def _describe(image: _Image, order: AxisOrder, version: int) -> dict:
+def _describe(image: _Image, order: AxisOrder, version: int) -> dict[str, Any]:
     found: dict[str, Any] = {"detector": "Gatan (DM)"}
     header: dict[str, Any] = {"version": version, "image": image.index,
                               "dimensions": list(image.dims)}  # fmt: skip

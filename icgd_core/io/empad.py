@@ -26,6 +26,7 @@ import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -68,8 +69,8 @@ class EmpadXml:
     scan_shape: tuple[int, int] | None
     """``(Ny, Nx)``; none for a frame stack (``series_count``)."""
     series_count: int | None
-    metadata: dict = field(default_factory=dict)
-    header: dict = field(default_factory=dict)
+    metadata: dict[str, Any] = field(default_factory=dict)
+    header: dict[str, Any] = field(default_factory=dict)
 
 
 def _bad(path: str, what: str) -> DatasetError:
@@ -80,7 +81,7 @@ def _bad(path: str, what: str) -> DatasetError:
     )
 
 
-def _float(node) -> float | None:
+def _float(node: ET.Element | None) -> float | None:
     if node is None or node.text is None:
         return None
     try:
@@ -90,7 +91,7 @@ def _float(node) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def _int(node) -> int | None:
+def _int(node: ET.Element | None) -> int | None:
     value = _float(node)
     return int(value) if value is not None and value == int(value) and value > 0 else None
 
@@ -122,7 +123,7 @@ def parse_empad_xml(raw: bytes, *, path: str = "<bytes>") -> EmpadXml:
             ".xml under the name the .xml gives",
             path=path,
         )
-    header: dict = {"raw_file": name}
+    header: dict[str, Any] = {"raw_file": name}
     series = None
     scan = None
     pix_x, pix_y = _int(root.find("pix_x")), _int(root.find("pix_y"))
@@ -141,7 +142,7 @@ def parse_empad_xml(raw: bytes, *, path: str = "<bytes>") -> EmpadXml:
         if rx and ry:
             scan = (ry, rx)
             header.update(scan_resolution_x=rx, scan_resolution_y=ry)
-    found: dict = {"detector": "EMPAD"}
+    found: dict[str, Any] = {"detector": "EMPAD"}
     iom = root.find("iom_measurements")
     if iom is not None:
         voltage = _float(iom.find("high_voltage"))
@@ -259,7 +260,7 @@ def open_empad(path: str, data: DataConfig) -> FrameSource:
     def read_frames(start: int, stop: int) -> np.ndarray:
         return np.array(records[start:stop, :ky, :])
 
-    def describe() -> dict:
+    def describe() -> dict[str, Any]:
         layout = {"order": AxisOrder.FRAMES_FIRST.value, "source": "EMPAD: frames follow the scan"}
         return {"metadata": dict(parsed.metadata), "header": {"empad": parsed.header},
                 "layout": layout}  # fmt: skip

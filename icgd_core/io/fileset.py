@@ -391,7 +391,7 @@ def check_fileset(files: Sequence[Mapping[str, Any]], data: DataConfig) -> None:
                 "or declare it with role 'companion'",
                 path=header["name"],
             )
-    fmt = data.format
+    fmt: DataFormat | ReaderFormat = data.format
     if fmt is DataFormat.AUTO:
         try:
             fmt = detect_format(path)

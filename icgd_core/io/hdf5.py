@@ -3,8 +3,13 @@
 Every object is opened through :mod:`icgd_core.io._hdf5_vet` (nothing outside the file is
 reached); the metadata are read by :mod:`icgd_core.io._hdf5_meta`."""
 
+from __future__ import annotations
+
 import os
 import re
+from collections.abc import Callable
+from io import BufferedReader
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,6 +28,9 @@ from icgd_core.io._source import FrameSource, check_positions_node
 from icgd_core.io.errors import DatasetError
 from icgd_core.io.layout import resolve_axis_order
 
+if TYPE_CHECKING:  # h5py ships no type information: these name what is passed, for readers
+    import h5py
+
 __all__ = [
     "HDF5_SIGNATURE",
     "filter_error",
@@ -36,11 +44,11 @@ HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 _MAX_LISTED = 20
 
 
-def _list_datasets(f) -> list[str]:
+def _list_datasets(f: h5py.File) -> list[str]:
     h5py = h5py_module()
     found: list[str] = []
 
-    def visit(name, obj):
+    def visit(name: str, obj: object) -> bool | None:
         if isinstance(obj, h5py.Dataset):
             found.append(f"/{name} {tuple(obj.shape)} {obj.dtype}")
         return True if len(found) >= _MAX_LISTED else None  # True stops the walk
@@ -67,7 +75,7 @@ def _open_error(path: str, exc: OSError) -> DatasetError:
     )
 
 
-def _positions_reader(f, path: str):
+def _positions_reader(f: h5py.File, path: str) -> Callable[[str], np.ndarray | None]:
     h5py = h5py_module()
 
     def read(name: str) -> np.ndarray | None:
@@ -75,12 +83,13 @@ def _positions_reader(f, path: str):
         if obj is None:
             return None
         check_positions_node(obj, isinstance(obj, h5py.Dataset), name, path, "dataset")
-        return obj[()]
+        value: np.ndarray = obj[()]
+        return value
 
     return read
 
 
-def open_file(path: str):
+def open_file(path: str) -> tuple[h5py.File, BufferedReader]:
     """``(h5py.File, file object)``: HDF5 reads the file through the Python file object, so an
     external link or a virtual dataset's source (when a check missed one) opens this same file,
     never another.
@@ -105,7 +114,7 @@ _DEFAULT_DATASET_PATH = DataConfig.model_fields["dataset_path"].default
 _MASTER_PATHS = ("/entry/data", "entry/data", "/entry/data/")
 
 
-def reads_dectris_master(f, data: DataConfig) -> bool:
+def reads_dectris_master(f: h5py.File, data: DataConfig) -> bool:
     """Whether ``f`` is read as a DECTRIS master: it is one, and ``data.dataset_path`` names
     its ``/entry/data`` or is the default while the file has no such dataset."""
     from icgd_core.io.dectris import is_master

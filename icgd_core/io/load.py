@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 
 from icgd_core._arrays import readonly
 from icgd_core.config import DataConfig, ExperimentConfig
@@ -57,13 +58,13 @@ class Dataset:
     translated by the difference of the two nominal sets' means.
     """
 
-    patterns: np.ndarray
+    patterns: npt.NDArray[np.float32]
     """float32 ``(N, K, K)``, zero frequency at ``(0, 0)`` (ifftshifted)."""
     scan_shape: tuple[int, int]
     """``(Ny, Nx)``, ``N = Ny * Nx``, row-major."""
-    positions_nominal_A: np.ndarray
+    positions_nominal_A: npt.NDArray[np.float64]
     """float64 ``(N, 2)`` ``(y, x)`` Å: from ``data.positions_path`` or the centred raster."""
-    positions_true_A: np.ndarray | None
+    positions_true_A: npt.NDArray[np.float64] | None
     """float64 ``(N, 2)`` when the file has ``positions_true`` (benchmarks), else none."""
     pixel_size_A: float
     """Real-space pixel of the reconstruction, ``1 / (K Δk)`` with the binned detector pixel."""
@@ -78,7 +79,7 @@ class Dataset:
     holds one pattern-sized array. The dataset is then spent: its ``patterns`` are empty and a
     second reconstruction refuses it. Without it a run copies the patterns and leaves them."""
 
-    def take_patterns(self) -> np.ndarray:
+    def take_patterns(self) -> npt.NDArray[np.float32]:
         """Hand the patterns of a :attr:`single_use` dataset over, writeable, to the caller,
         who becomes their only holder; the dataset keeps an empty ``(0, K, K)`` stack. Raises
         ``ValueError`` for a dataset that is not single-use or whose patterns were taken."""
@@ -101,23 +102,31 @@ class Dataset:
     @property
     def n_positions(self) -> int:
         """N."""
-        return self.patterns.shape[0]
+        return int(self.patterns.shape[0])
 
     @property
     def window_px(self) -> int:
         """K."""
-        return self.patterns.shape[-1]
+        return int(self.patterns.shape[-1])
 
 
-def _bin(frames: np.ndarray, b: int) -> np.ndarray:
+def _bin(frames: npt.NDArray[np.float32], b: int) -> npt.NDArray[np.float32]:
     if b == 1:
         return frames
     n, ky, kx = frames.shape
-    return frames.reshape(n, ky // b, b, kx // b, b).sum(axis=(2, 4))
+    binned: npt.NDArray[np.float32] = frames.reshape(n, ky // b, b, kx // b, b).sum(axis=(2, 4))
+    return binned
+
+
+def _known(shape: tuple[int, int] | None) -> tuple[int, int]:
+    """A scan shape of a plan made with ``require_scan`` (so never none)."""
+    if shape is None:
+        raise ValueError("the scan plan has no scan shape: plan it with require_scan=True")
+    return shape
 
 
 def _check_memory(src: FrameSource, plan: ScanPlan) -> None:
-    ny, nx = plan.scan_shape
+    ny, nx = _known(plan.scan_shape)
     ky, kx = plan.pattern_shape
     need = load_bytes(src, plan, _CHUNK_BYTES)
     have = physical_memory_bytes()
@@ -140,7 +149,9 @@ class _ValueTally:
     can store it; :meth:`finish` refuses the dataset when either was more than noise.
     """
 
-    def __init__(self, src: FrameSource, n: int, where, fix_nonfinite: str):
+    def __init__(
+        self, src: FrameSource, n: int, where: Callable[[int], str], fix_nonfinite: str
+    ) -> None:
         self.src, self.n, self.where, self.fix_nonfinite = src, n, where, fix_nonfinite
         self.may_be_nonfinite = src.dtype.kind == "f"  # integer counts cannot hold NaN
         self.may_be_negative = src.dtype.kind in "if"
@@ -187,7 +198,8 @@ class _ValueTally:
             if self.first_nonpositive is None:
                 m = int(np.argmax(nonpositive))
                 self.first_nonpositive = (first + m, float(sums[m]))
-        return np.maximum(frames, 0)
+        clamped: np.ndarray = np.maximum(frames, 0)
+        return clamped
 
     def finish(self) -> None:
         src, n = self.src, self.n
@@ -268,8 +280,8 @@ def _ifftshift_into(out: np.ndarray, frames: np.ndarray) -> None:
 
 def _read_patterns(
     src: FrameSource, plan: ScanPlan, on_block: Callable[[float], None] | None
-) -> np.ndarray:
-    ny, nx_rec = plan.recorded_scan_shape
+) -> npt.NDArray[np.float32]:
+    ny, nx_rec = _known(plan.recorded_scan_shape)
     nx = nx_rec - plan.flyback_columns
     k = plan.pattern_shape
     y0, x0 = plan.crop_start
@@ -322,7 +334,7 @@ def _positions(
     src: FrameSource, plan: ScanPlan, data: DataConfig, experiment: ExperimentConfig
 ) -> tuple[np.ndarray, np.ndarray | None]:
     raster = raster_positions(
-        plan.scan_shape, experiment.scan_step_A, rotation_deg=experiment.scan_rotation_deg
+        _known(plan.scan_shape), experiment.scan_step_A, rotation_deg=experiment.scan_rotation_deg
     )
     translate = np.zeros(2)
     if data.positions_path is not None:
@@ -371,7 +383,7 @@ def load_source(
     pixel_invA = experiment.pixel_invA * plan.detector_bin
     return Dataset(
         patterns=readonly(patterns),
-        scan_shape=plan.scan_shape,
+        scan_shape=_known(plan.scan_shape),
         positions_nominal_A=readonly(np.ascontiguousarray(nominal, dtype=np.float64)),
         positions_true_A=None if true is None else readonly(np.ascontiguousarray(true)),
         pixel_size_A=real_space_pixel_A(ky, pixel_invA),

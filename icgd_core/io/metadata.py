@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from icgd_core.config import AxisOrder, DataConfig, DataFormat
+from icgd_core.io._source import FrameSource
 from icgd_core.io.errors import DatasetError
 from icgd_core.io.probe_file import open_source, plan_scan
 
@@ -26,7 +27,7 @@ EXPERIMENT_KEYS = (
 _DEFAULT_ORDERS = (AxisOrder.FRAMES_FIRST, AxisOrder.SCAN_SCAN_DET_DET)
 
 
-def _scan_source(src, data: DataConfig) -> str | None:
+def _scan_source(src: FrameSource, data: DataConfig) -> str | None:
     if data.scan_shape is not None:
         return "data.scan_shape"
     if src.scan_shape_in_file is not None and data.frame_offset == 0:
@@ -75,6 +76,7 @@ def read_metadata(path: str | Path, data: DataConfig | None = None) -> dict[str,
                 f"{src.location}: {src.n_frames} frames and no scan shape in the file: set "
                 "data.scan_shape"
             )
+        order_source: str | None
         if data.axis_order is not AxisOrder.AUTO:
             order_source = "data.axis_order"
         elif layout.get("order"):

@@ -94,7 +94,7 @@ class MibHeader:
         """Header plus pixels of one frame."""
         return self.header_bytes + self.payload_bytes
 
-    def key(self) -> tuple:
+    def key(self) -> tuple[int, int, int, int, str]:
         """The fields every frame of a file must share."""
         return (self.header_bytes, self.chips, self.width, self.height, self.depth)
 

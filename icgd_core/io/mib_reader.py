@@ -14,6 +14,7 @@ import itertools
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -118,9 +119,13 @@ def _open_part(path: str, hdr: MerlinHdr | None) -> _Part:
             "are missing or duplicated; re-copy the file",
             path=path,
         )
-    payload = ("data", first.dtype, (first.height, first.width))
+    payload: tuple[str, np.dtype[np.generic], tuple[int, ...]] = (
+        "data",
+        first.dtype,
+        (first.height, first.width),
+    )
     if first.is_raw:
-        payload = ("data", np.uint8, (first.payload_bytes,))
+        payload = ("data", np.dtype(np.uint8), (first.payload_bytes,))
     rec_dtype = np.dtype([("header", f"S{first.header_bytes}"), payload])
     return _Part(path, first, first_raw, n_frames, rec_dtype)
 
@@ -194,6 +199,7 @@ def open_mib(path: str, data: DataConfig) -> FrameSource:
         fixed=AxisOrder.FRAMES_FIRST,
     )
     layout = _layout(first)
+    raw_bits = first.raw_bits  # set for raw frames by _with_depth
 
     def read_part(part: _Part, lo: int, hi: int) -> np.ndarray:
         expected_fields = part.first_raw.split(b",", 7)[2:7]
@@ -215,9 +221,9 @@ def open_mib(path: str, data: DataConfig) -> FrameSource:
                     "width, height, depth); the file mixes acquisitions or is corrupt",
                     path=part.path,
                 )
-        if first.is_raw:
+        if raw_bits is not None and first.is_raw:
             return decode_raw(
-                np.asarray(block["data"]), first.raw_bits, first.height, first.width, layout
+                np.asarray(block["data"]), raw_bits, first.height, first.width, layout
             )
         return np.asarray(block["data"])
 
@@ -232,7 +238,7 @@ def open_mib(path: str, data: DataConfig) -> FrameSource:
             k += 1
         return out
 
-    def describe() -> dict:
+    def describe() -> dict[str, Any]:
         fields = parts[0].first_raw.split(b",")
         header = {
             "chips": first.chips,
@@ -251,7 +257,7 @@ def open_mib(path: str, data: DataConfig) -> FrameSource:
         for i, key in ((9, "timestamp"), (10, "shutter_time_s")):
             if len(fields) > i:
                 header[key] = fields[i].decode("ascii", "replace").strip()
-        found: dict = {"detector": f"Merlin ({first.layout} {first.depth})"}
+        found: dict[str, Any] = {"detector": f"Merlin ({first.layout} {first.depth})"}
         if first.is_raw:
             found["counter_depth_bits"] = first.raw_bits
         if hdr is not None:

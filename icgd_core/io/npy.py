@@ -2,6 +2,7 @@
 
 import math
 import os
+from collections.abc import Callable
 
 import numpy as np
 
@@ -141,7 +142,9 @@ def read_contiguous_frames(
     return out.reshape(-1, *frame_shape)
 
 
-def _frame_reader(path: str, shape: tuple[int, ...], dtype: np.dtype, offset: int):
+def _frame_reader(
+    path: str, shape: tuple[int, ...], dtype: np.dtype, offset: int
+) -> Callable[[int, int], np.ndarray]:
     """``read_frames(start, stop)`` of a C-order array whose last two axes are a frame."""
     frame_shape = tuple(shape[-2:])
 

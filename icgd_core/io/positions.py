@@ -11,13 +11,14 @@ of their simulation cell; compare positions after removing the mean translation.
 """
 
 import numpy as np
+import numpy.typing as npt
 
 from icgd_core.conventions import POSITION
 
 __all__ = ["raster_positions", "rotation_matrix", "scan_indices"]
 
 
-def rotation_matrix(angle_deg: float) -> np.ndarray:
+def rotation_matrix(angle_deg: float) -> npt.NDArray[np.float64]:
     """``(2, 2)`` rotation ``[[cos, −sin], [sin, cos]]`` acting on ``(y, x)`` column vectors.
 
     It turns the x axis toward −y: the angle ``atan2(y, x)`` falls by ``angle_deg``, which is
@@ -27,7 +28,7 @@ def rotation_matrix(angle_deg: float) -> np.ndarray:
     return np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]], dtype=POSITION)
 
 
-def scan_indices(scan_shape: tuple[int, int]) -> np.ndarray:
+def scan_indices(scan_shape: tuple[int, int]) -> npt.NDArray[np.int32]:
     """``(N, 2)`` int32 ``(iy, ix)`` of each scan point, row-major (x fastest)."""
     ny, nx = scan_shape
     iy, ix = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
@@ -40,7 +41,7 @@ def raster_positions(
     *,
     rotation_deg: float = 0.0,
     centre_A: tuple[float, float] = (0.0, 0.0),
-) -> np.ndarray:
+) -> npt.NDArray[np.float64]:
     """The nominal raster ``(N, 2)`` float64 ``(y, x)`` Å, centred on ``centre_A``."""
     ny, nx = scan_shape
     if ny < 1 or nx < 1:
@@ -49,4 +50,5 @@ def raster_positions(
         raise ValueError(f"step_A must be > 0, got {step_A}")
     idx = scan_indices(scan_shape).astype(POSITION)
     grid = (idx - np.array([(ny - 1) / 2.0, (nx - 1) / 2.0])) * step_A
-    return grid @ rotation_matrix(rotation_deg).T + np.asarray(centre_A, dtype=POSITION)
+    rotated: npt.NDArray[np.float64] = grid @ rotation_matrix(rotation_deg).T
+    return rotated + np.asarray(centre_A, dtype=POSITION)

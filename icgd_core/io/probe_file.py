@@ -3,6 +3,7 @@
 import posixpath
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -356,7 +357,7 @@ class DatasetInfo:
     detector_transform: str = "identity"
     """``data.detector_transform`` applied to each frame; ``detector_shape`` is after it."""
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         """JSON-ready dict."""
         return asdict(self)
 

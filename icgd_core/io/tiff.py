@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import math
 import os
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, TypedDict
 
 import numpy as np
 
@@ -29,6 +30,9 @@ from icgd_core.io._reader_format import ReaderFormat
 from icgd_core.io._source import MAX_FRAMES, FrameSource
 from icgd_core.io.errors import DatasetError
 from icgd_core.io.layout import resolve_axis_order
+
+if TYPE_CHECKING:  # imported where a TIFF is opened
+    import tifffile
 
 __all__ = ["TIFF_MAGICS", "looks_like_tiff", "open_tiff"]
 
@@ -92,7 +96,16 @@ def _check_bytes(path: str, page: Any, index: int, size: int) -> None:
             )
 
 
-_SINGLE_FILE = {"_multifile": False, "is_ome": False, "is_mmstack": False, "is_ndtiff": False}
+class _TiffFlags(TypedDict):
+    _multifile: bool
+    is_ome: bool
+    is_mmstack: bool
+    is_ndtiff: bool
+
+
+_SINGLE_FILE: _TiffFlags = {
+    "_multifile": False, "is_ome": False, "is_mmstack": False, "is_ndtiff": False
+}
 """tifffile's readers of multi-file series (OME-TIFF, Micro-Manager, NDTiff) open the files
 their metadata name, beside the file or anywhere a ``../`` leads: turned off, so that only the
 uploaded file is read (such a file is read as the pages it holds itself)."""
@@ -114,7 +127,7 @@ def _scan_axes(series: Any, path: str) -> tuple[int, int] | None:
     return shape[0], shape[1]
 
 
-def _describe(tif: Any, series: Any, scan: tuple[int, int] | None) -> dict:
+def _describe(tif: Any, series: Any, scan: tuple[int, int] | None) -> dict[str, Any]:
     page = series.pages[0] if series.pages else None
     header: dict[str, Any] = {"series": series.kind, "axes": series.axes,
                               "shape": list(series.shape)}  # fmt: skip
@@ -191,7 +204,15 @@ def open_tiff(path: str, data: DataConfig) -> FrameSource:
         raise
 
 
-def _source(path, data, tif, series, pages, size, close) -> FrameSource:
+def _source(
+    path: str,
+    data: DataConfig,
+    tif: tifffile.TiffFile,
+    series: tifffile.TiffPageSeries,
+    pages: list[Any],  # tifffile types a page as TiffPage | TiffFrame | None
+    size: int,
+    close: Callable[[], None],
+) -> FrameSource:
     """The :class:`FrameSource` of the parsed ``series``; ``close`` releases the file."""
     shape = tuple(int(s) for s in series.shape)
     if len(shape) < 2 or not series.axes.endswith("YX"):

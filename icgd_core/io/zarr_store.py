@@ -5,11 +5,13 @@ read, and a key whose file lies outside the root is refused, so a symlinked chun
 directory or an absolute key never makes the service read another file.
 """
 
+from __future__ import annotations
+
 import math
 import os
-from collections.abc import AsyncIterator, Iterable
+from collections.abc import AsyncIterator, Callable, Iterable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from zarr.storage import LocalStore
@@ -24,7 +26,20 @@ from icgd_core.io._source import (
     human_bytes,
 )
 from icgd_core.io.errors import DatasetError
-from icgd_core.io.layout import classify_axis, hint_from_axis_names, resolve_axis_order
+from icgd_core.io.layout import (
+    LayoutHint,
+    classify_axis,
+    hint_from_axis_names,
+    resolve_axis_order,
+)
+
+if TYPE_CHECKING:  # zarr itself is imported where a store is opened
+    import zarr
+    from zarr.abc.buffer import Buffer, BufferPrototype
+    from zarr.abc.store import ByteRequest
+    from zarr.types import ArrayV2, ArrayV3
+
+    _Array = ArrayV2 | ArrayV3
 
 __all__ = ["ConfinedStore", "open_zarr"]
 
@@ -54,7 +69,7 @@ class ConfinedStore(LocalStore):
         super().__init__(Path(root).resolve(), read_only=read_only)
         self.label = str(root) if label is None else label
 
-    def with_read_only(self, read_only: bool = False) -> "ConfinedStore":
+    def with_read_only(self, read_only: bool = False) -> ConfinedStore:
         """The same confined store with another read-only flag (zarr asks for one)."""
         return type(self)(self.root, read_only=read_only, label=self.label)
 
@@ -85,17 +100,30 @@ class ConfinedStore(LocalStore):
             )
         return resolved
 
-    def get_sync(self, key: str, *, prototype=None, byte_range=None):
+    def get_sync(
+        self,
+        key: str,
+        *,
+        prototype: BufferPrototype | None = None,
+        byte_range: ByteRequest | None = None,
+    ) -> Buffer | None:
         """Read ``key`` (confined)."""
         self.confined_path(key)
         return super().get_sync(key, prototype=prototype, byte_range=byte_range)
 
-    async def get(self, key: str, prototype=None, byte_range=None):
+    async def get(
+        self,
+        key: str,
+        prototype: BufferPrototype | None = None,
+        byte_range: ByteRequest | None = None,
+    ) -> Buffer | None:
         """Read ``key`` (confined)."""
         self.confined_path(key)
         return await super().get(key, prototype, byte_range)
 
-    async def get_partial_values(self, prototype, key_ranges: Iterable[tuple[str, Any]]):
+    async def get_partial_values(
+        self, prototype: BufferPrototype, key_ranges: Iterable[tuple[str, ByteRequest | None]]
+    ) -> list[Buffer | None]:
         """Read parts of several keys (each confined)."""
         key_ranges = list(key_ranges)
         for key, _ in key_ranges:
@@ -163,7 +191,9 @@ def _stored(store: ConfinedStore, array_path: str) -> tuple[int, int]:
     return files, size
 
 
-def _check_storage(store: ConfinedStore, array, location: str, name: str | None) -> None:
+def _check_storage(
+    store: ConfinedStore, array: _Array, location: str, name: str | None
+) -> None:
     """Refuse an array that declares data its store does not hold (a decompression bomb).
 
     Zarr leaves chunks that equal the fill value unwritten, so absent chunks alone are no
@@ -193,10 +223,10 @@ def _check_storage(store: ConfinedStore, array, location: str, name: str | None)
         )
 
 
-def _list_arrays(group) -> list[str]:
+def _list_arrays(group: zarr.Group) -> list[str]:
     import zarr
 
-    found = []
+    found: list[str] = []
     for name, node in group.members(max_depth=None):
         if isinstance(node, zarr.Array):
             found.append(f"{name} {tuple(node.shape)} {node.dtype}")
@@ -205,7 +235,7 @@ def _list_arrays(group) -> list[str]:
     return found
 
 
-def _get(group, name: str, label: str) -> Any:
+def _get(group: zarr.Group, name: str, label: str) -> _Array | zarr.Group | None:
     try:
         return group[name.strip("/")]
     except KeyError:
@@ -221,7 +251,7 @@ def _get(group, name: str, label: str) -> Any:
         ) from exc
 
 
-def _positions_reader(node, label: str):
+def _positions_reader(node: zarr.Group, label: str) -> Callable[[str], np.ndarray | None]:
     import zarr
 
     def read(pname: str) -> np.ndarray | None:
@@ -229,14 +259,17 @@ def _positions_reader(node, label: str):
         if found is None:
             return None
         check_positions_node(found, isinstance(found, zarr.Array), pname, label, "array")
-        return found[...]
+        assert isinstance(found, zarr.Array)  # a group was refused just above
+        return np.asarray(found[...])  # already a NumPy array: no copy
 
     return read
 
 
-def _describe(array, node, hint) -> dict:
+def _describe(
+    array: _Array, node: _Array | zarr.Group, hint: LayoutHint | None
+) -> dict[str, Any]:
     """Acquisition settings from the array's (and the group's) attributes, same names as HDF5."""
-    found: dict = {}
+    found: dict[str, Any] = {}
     for holder in (node, array):
         try:
             attrs = dict(holder.attrs)
@@ -244,8 +277,9 @@ def _describe(array, node, hint) -> dict:
             continue
         for name, (key, factor) in ATTR_ALIASES.items():
             value = attrs.get(name)
-            numeric = isinstance(value, int | float) and not isinstance(value, bool)
-            if numeric and math.isfinite(value):
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                continue
+            if math.isfinite(value):
                 found[key] = float(value) * factor
         for name, key in TEXT_ATTRS.items():
             if isinstance(attrs.get(name), str):

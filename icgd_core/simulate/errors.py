@@ -73,7 +73,7 @@ class ScanErrorParams:
     jitter_sigma_A: float = 0.1
     """Standard deviation of the scan noise per axis, Å."""
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if not -1.0 < self.compression < 1.0:
             raise ValueError(f"compression must be in (-1, 1), got {self.compression}")
         if not 0.0 <= self.line_row_fraction <= 0.5:
@@ -107,7 +107,8 @@ class ScanErrors:
         """True positions ``(N, 2)`` for the nominal ones."""
         centre = np.asarray(self.centre_A, dtype=POSITION)
         affine = (nominal_A - centre) @ self.matrix.T + centre
-        return affine + self.line_A + self.smooth_A + self.jitter_A
+        true: np.ndarray = affine + self.line_A + self.smooth_A + self.jitter_A
+        return true
 
     def description(self) -> str:
         """One line saying what was applied."""
@@ -169,7 +170,8 @@ def _has_jitter(case: ErrorCase) -> bool:
 def affine_matrix(compression: float, shear: float, rotation_deg: float) -> np.ndarray:
     """``R(θ) S(γ) (1 − c)`` as a ``(2, 2)`` matrix on ``(y, x)`` column vectors."""
     shear_m = np.array([[1.0, 0.0], [shear, 1.0]])
-    return rotation_matrix(rotation_deg) @ shear_m * (1.0 - compression)
+    matrix: np.ndarray = rotation_matrix(rotation_deg) @ shear_m * (1.0 - compression)
+    return matrix
 
 
 @dataclass(frozen=True)

@@ -46,7 +46,7 @@ class CrystalParams:
     """Keep only the columns within this distance of ``origin_A`` (a flake in vacuum); none = an
     infinite crystal."""
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if not self.lattice_constant_A > 0:
             raise ValueError(f"lattice_constant_A must be > 0, got {self.lattice_constant_A}")
         if not self.column_sigma_A > 0:

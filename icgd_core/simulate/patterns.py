@@ -70,7 +70,7 @@ class SimulationParams:
     errors: ScanErrorParams = field(default_factory=ScanErrorParams)
     """Magnitudes of the scan-position errors."""
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         ny, nx = self.scan_shape
         if ny < 1 or nx < 1:
             raise ValueError(f"scan_shape must be positive, got {self.scan_shape}")

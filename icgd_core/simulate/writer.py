@@ -34,7 +34,7 @@ def _software_version() -> str:
         return "unknown"
 
 
-def write_simulation_h5(sim: "Simulation", path: str | os.PathLike) -> Path:
+def write_simulation_h5(sim: "Simulation", path: str | os.PathLike[str]) -> Path:
     """Write ``sim`` in the layout of /work/shared/data (atomically: temporary file + rename).
 
     Datasets: ``datacube`` float32 ``(Ny, Nx, K, K)`` (detector layout), ``positions_nominal``

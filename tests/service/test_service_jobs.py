@@ -256,6 +256,29 @@ def test_a_scan_step_without_overlap_is_422_naming_the_step(live, dataset, step)
         assert c.post("/v1/jobs", json={"dataset_id": dataset["id"], "config": ok}).is_success
 
 
+def test_a_disc_larger_than_the_detector_is_422_naming_the_semiangle(live, dataset):
+    """The bright-field disc's radius grows with the semi-angle; on the 64-pixel detector it
+    fits below 32 px. Just above that limit the geometry check refuses the config at
+    ``experiment.semiangle_mrad``; just below it the job is accepted."""
+    from icgd_core.physics import aperture_radius_px, detector_pixel_invA
+
+    exp = example_config()["experiment"]
+    pixel_invA = detector_pixel_invA(exp["energy_eV"], pixel_mrad=exp["detector_pixel_mrad"])
+    radius_px = aperture_radius_px(exp["energy_eV"], exp["semiangle_mrad"], pixel_invA)
+    limit_mrad = exp["semiangle_mrad"] * 32.0 / radius_px  # radius ∝ semi-angle
+    with live.client() as c:
+        too_wide = example_config(experiment={"semiangle_mrad": 1.02 * limit_mrad})
+        r = c.post("/v1/jobs", json={"dataset_id": dataset["id"], "config": too_wide})
+        assert r.status_code == 422, r.text
+        error = r.json()["errors"][0]
+        assert error["loc"] == ["body", "config", "experiment", "semiangle_mrad"]
+        assert error["type"] == "config_error"
+        assert "does not fit the 64-pixel detector" in error["msg"]
+        assert c.get("/v1/jobs").json()["total"] == 0
+        fits = example_config(experiment={"semiangle_mrad": 0.98 * limit_mrad})
+        assert c.post("/v1/jobs", json={"dataset_id": dataset["id"], "config": fits}).is_success
+
+
 def test_a_job_that_cannot_fit_in_memory_is_422_naming_the_field(tmp_path):
     # 300 MiB: the 4x4 job fits on the detector grid; at upsample 4 its 256-px windows' batch
     # buffers do not
