@@ -55,6 +55,7 @@ from icgd_core.workflow_start import (
     check_counts,
     decide_upsample,
     initial_checkpoint,
+    probe_hold_reason,
     rms_A,
     stage_plan,
     total_iterations,
@@ -108,6 +109,7 @@ class _Run:
         self.saved_b = checkpoint.saved_b
         self.k_cut = checkpoint.k_cut_invA
         self.timings = dict(checkpoint.timings_s)
+        self.probe_hold = probe_hold_reason(config)
 
     # -- the stages' position updates -------------------------------------------------------
     def _pieces(self, stage_iteration: int) -> int:
@@ -265,7 +267,11 @@ class _Run:
         if stage is Stage.STAGE4 and stage_iteration == 0 and self.saved_b is not None:
             restart_update = self._end_of_stage3()
         moves = stage in (Stage.STAGE2, Stage.STAGE3) and mode is not Mode.NONE
-        update_probe = cfg.engine.beta > 0 and self.iteration >= cfg.engine.probe_update_start
+        update_probe = (
+            cfg.engine.beta > 0
+            and self.iteration >= cfg.engine.probe_update_start
+            and not (stage is Stage.STAGE2 and self.probe_hold is not None)
+        )
         result = epie_iteration(
             self.plan,
             self.state,
@@ -409,6 +415,8 @@ def reconstruct(
             )
             if run.iteration == end:
                 run.history[stage.value] = run.state.positions_A.copy()
+            if stage is Stage.STAGE2 and run.iteration == first + 1 and run.probe_hold:
+                message = run.probe_hold if message is None else f"{message}; {run.probe_hold}"
             if callback is not None:
                 callback(
                     ProgressReport(

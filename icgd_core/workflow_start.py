@@ -18,11 +18,13 @@ from icgd_core.config import (
     ConfigError,
     Mode,
     NoiseModel,
+    ProbeDuringAffine,
     ReconstructionConfig,
     check_geometry,
 )
 from icgd_core.engine import UpsampleDecision, choose_upsample, initial_state
 from icgd_core.io import Dataset
+from icgd_core.physics import wavelength_A
 from icgd_core.workflow_types import ProgressReport, Stage
 
 __all__ = [
@@ -30,6 +32,7 @@ __all__ = [
     "check_counts",
     "decide_upsample",
     "initial_checkpoint",
+    "probe_hold_reason",
     "rms_A",
     "stage_plan",
     "total_iterations",
@@ -41,6 +44,32 @@ _TRANSPOSE_PATTERNS = 64
 
 SHIFT_CLASSES = ("affine", "line", "lpf", "hpf", "unconstrained")
 """The per-class shift accumulators of a run (results' ``shifts/<name>``)."""
+
+
+def probe_hold_reason(config: ReconstructionConfig) -> str | None:
+    """Why ``icgd``'s stage 2 holds the probe (``affine.probe``), or none when it refines it.
+
+    ``auto`` holds it when the defocus exceeds the probe's depth of field ``λ / α²`` (see
+    :class:`~icgd_core.config.ProbeDuringAffine`).
+    """
+    choice = config.affine.probe
+    if config.mode is not Mode.ICGD or not config.affine.enabled or config.engine.beta == 0:
+        return None
+    if choice is ProbeDuringAffine.REFINE:
+        return None
+    if choice is ProbeDuringAffine.HOLD:
+        return "affine.probe = hold: the probe is held during stage 2"
+    if choice is ProbeDuringAffine.AUTO:
+        exp = config.experiment
+        depth_A = wavelength_A(exp.energy_eV) / (exp.semiangle_mrad * 1e-3) ** 2
+        if abs(exp.defocus_A) <= depth_A:
+            return None
+        return (
+            f"affine.probe = auto: the probe is held during stage 2, because the defocus "
+            f"({exp.defocus_A:g} Å) exceeds the probe's depth of field ({depth_A:.0f} Å), where "
+            "a change of the probe's defocus and a uniform scaling of the scan look alike"
+        )
+    raise ValueError(f"unknown affine.probe {choice!r}")
 
 
 def stage_plan(config: ReconstructionConfig) -> tuple[tuple[Stage, int, int], ...]:

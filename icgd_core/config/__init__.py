@@ -28,6 +28,7 @@ from icgd_core.config.positions import (
     LowFrequencySource,
     LPFConfig,
     PositionsConfig,
+    ProbeDuringAffine,
     ScheduleConfig,
     Stage2Remainder,
 )
@@ -65,6 +66,7 @@ __all__ = [
     "NoiseModel",
     "PositionsConfig",
     "Precision",
+    "ProbeDuringAffine",
     "ReconstructionConfig",
     "ScheduleConfig",
     "Stage2Remainder",

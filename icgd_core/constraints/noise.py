@@ -11,10 +11,11 @@ from one position alone, and plain GD converges to that noisy estimate (0.103 Å
 The model: the true ``e`` is normal with variance ``s²`` per axis, the converged estimate is
 ``e`` plus noise of variance ``κ v`` (``κ ≥ 1``: the object is fitted to the same noise, so the
 joint estimate is worse than the bound; measured 2.6). :func:`jitter_prior` estimates ``s²``
-and ``κ`` from the estimates by the moment regression ``ê² = s² + κ v`` (``v`` varies ~13×
-between positions, so both are defined), and :func:`jitter_weights` gives the posterior-mean
-weights ``s² / (s² + κ v)``: a dark or flat patch's jitter estimate is shrunk, a sharp one's is
-kept, and where the data show no jitter above the noise (``s² → 0``) none is applied.
+and ``κ`` by maximum likelihood of ``ê ~ N(0, s² + κ v)`` (``κ`` is defined where ``v`` varies
+between positions, ~13× in focus; it is kept in ``[1, 10]``), and :func:`jitter_weights` gives
+the posterior-mean weights ``s² / (s² + κ v)``: a dark or flat patch's jitter estimate is
+shrunk, a sharp one's is kept, and where the data show no jitter above the noise (``s² → 0``)
+none is applied.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+from scipy import optimize
 
 from ._grid import as_vectors
 
@@ -29,6 +31,14 @@ __all__ = ["JitterPrior", "cramer_rao_A2", "jitter_prior", "jitter_weights"]
 
 _MIN_VARIANCE_A2 = 1e-10
 """Floor of ``s²`` (Å²): no evidence of jitter pulls the remainder back to zero."""
+
+MAX_INFORMATION_FACTOR = 10.0
+"""Largest ``κ`` the fit may choose: an estimate ten times noisier in variance than its bound
+(three times in spread) is where the premise of a nearly efficient estimate ends; measured
+1.7–2.6 on in-focus scans. Without a ceiling ``κ`` is not determined where ``v`` is uniform."""
+
+_FACTOR_GRID = 25
+"""Points of the log grid of ``κ`` before the 1-D refinement."""
 
 
 class JitterPrior(NamedTuple):
@@ -53,31 +63,66 @@ def cramer_rao_A2(denominator: np.ndarray, pixel_size_A: float) -> np.ndarray:
 
 
 def jitter_prior(
-    estimate_A: np.ndarray, variance_A2: np.ndarray, *, min_factor: float = 1.0
+    estimate_A: np.ndarray,
+    variance_A2: np.ndarray,
+    *,
+    min_factor: float = 1.0,
+    max_factor: float = MAX_INFORMATION_FACTOR,
 ) -> JitterPrior:
     """``s²`` per axis and ``κ`` from ML estimates ``ê`` (N, 2) Å and their bound ``v`` (N, 2) Å².
 
-    Least squares of ``ê² = s²_axis + κ v`` over both axes; ``κ`` is kept ≥ ``min_factor`` and
-    ``s²`` then re-estimated as ``mean(ê² − κ v)``, floored at 1e-10 Å².
+    Maximum likelihood of the marginal model ``ê ~ N(0, s²_axis + κ v)``, ``κ`` in
+    ``[min_factor, max_factor]``: for each ``κ`` of a log grid the two ``s²`` are 1-D
+    likelihood maximisations, and the best ``κ`` is refined between its neighbours. Unlike a
+    regression of ``ê²`` on ``v`` it weights each position by its own variance, so it stays
+    right where ``v`` hardly varies (a defocused probe) or is tiny against ``s²`` (high dose):
+    there the regression's slope ``κ`` is free and ran to 3478 on a simulated 200 Å defocus
+    scan at 1e6 e/Å², zeroing a jitter of 0.1 Å per axis that the data determine to 0.003 Å.
     """
     e = as_vectors(estimate_A, "estimate_A")
     v = np.asarray(variance_A2, dtype=np.float64)
     if v.shape != e.shape:
         raise ValueError(f"variance_A2 must have the shape of estimate_A {e.shape}, got {v.shape}")
+    if not 1.0 <= min_factor <= max_factor:
+        raise ValueError(f"need 1 ≤ min_factor ≤ max_factor, got {min_factor}, {max_factor}")
     finite = np.all(np.isfinite(v), axis=1)
     e, v = e[finite], v[finite]
     if len(e) < 3:
         return JitterPrior(np.full(2, _MIN_VARIANCE_A2), float(min_factor))
-    n = len(e)
-    design = np.zeros((2 * n, 3))
-    design[:n, 0] = 1.0
-    design[n:, 1] = 1.0
-    design[:, 2] = np.concatenate([v[:, 0], v[:, 1]])
-    target = np.concatenate([e[:, 0], e[:, 1]]) ** 2
-    coef, *_ = np.linalg.lstsq(design, target, rcond=None)
-    kappa = max(float(coef[2]), float(min_factor)) if np.isfinite(coef[2]) else float(min_factor)
-    s2 = np.maximum(np.mean(e**2 - kappa * v, axis=0), _MIN_VARIANCE_A2)
+    e2 = e**2
+    grid = np.geomspace(min_factor, max_factor, _FACTOR_GRID) if max_factor > min_factor else (
+        np.array([min_factor]))
+    fits = [_axis_variances(e2, kappa * v) for kappa in grid]
+    best = int(np.argmin([nll for _, nll in fits]))
+    if len(grid) > 1:
+        lo, hi = grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)]
+        refined = optimize.minimize_scalar(
+            lambda log_k: _axis_variances(e2, np.exp(log_k) * v)[1],
+            bounds=(np.log(lo), np.log(hi)), method="bounded", options={"xatol": 1e-4})
+        kappa = float(np.exp(refined.x))
+    else:
+        kappa = float(grid[0])
+    s2, _ = _axis_variances(e2, kappa * v)
     return JitterPrior(s2, kappa)
+
+
+def _axis_variances(e2: np.ndarray, noise_A2: np.ndarray) -> tuple[np.ndarray, float]:
+    """ML ``s²`` per axis of ``ê ~ N(0, s² + noise)`` and the negative log-likelihood there."""
+    s2 = np.empty(2)
+    total = 0.0
+    for axis in range(2):
+        x, n = e2[:, axis], noise_A2[:, axis]
+
+        def nll(log_s2: float, x: np.ndarray = x, n: np.ndarray = n) -> float:
+            var = np.exp(log_s2) + n
+            return float(np.sum(np.log(var) + x / var))
+
+        top = np.log(max(float(np.mean(x)), _MIN_VARIANCE_A2) * 4.0)
+        fit = optimize.minimize_scalar(nll, bounds=(np.log(_MIN_VARIANCE_A2), top),
+                                       method="bounded", options={"xatol": 1e-6})
+        s2[axis] = max(float(np.exp(fit.x)), _MIN_VARIANCE_A2)
+        total += nll(np.log(s2[axis]))
+    return s2, total
 
 
 def jitter_weights(prior: JitterPrior, variance_A2: np.ndarray) -> np.ndarray:

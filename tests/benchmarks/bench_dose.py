@@ -23,11 +23,13 @@ noise-free reconstruction (mode ``none``, ``--truth-iterations`` iterations) at 
 positions, with counts scaled to the measured mean pattern sum. Noise-free rows have no bound.
 
 Columns: nominal and per-mode residual RMS position error (after removing the mean
-translation, Å), the bound on it ``sqrt(mean trace F⁻¹)`` (Å) and on the scan rotation (°) and
-isotropic scale (%), residual ÷ bound for ``gd`` and ``icgd``, the calibration's decision (its
-rotation and scale error against the least-squares affine of the true positions when applied)
-and the RMS error of the calibrated start positions, seconds, and the ``engine.upsample``
-factor the runs used (``a1``/``a2``: chosen by ``auto``). The last line is
+translation, Å), the bound on it ``sqrt(mean trace F⁻¹)`` (Å), the van Trees bound of the jitter
+alone with its true spread as the prior (``bayes_A``: no estimator's residual is below it on
+average, since no constraint pools an independent per-position error), the bounds on the scan
+rotation (°) and isotropic scale (%), residual ÷ bound for ``gd`` and ``icgd``, the
+calibration's decision (its rotation and scale error against the least-squares affine of the
+true positions when applied) and the RMS error of the calibrated start positions, seconds, and
+the ``engine.upsample`` factor the runs used (``a1``/``a2``: chosen by ``auto``). The last line is
 ``worst_default_residual_A_at_1e5=<largest icgd residual at 1e5 e/Å²>
 icgd_over_gd_at_1e5=<largest icgd/gd ratio there> calibration_never_worse=<yes: no calibrated
 start is farther from the truth than the nominal raster>``.
@@ -35,6 +37,7 @@ start is farther from the truth than the nominal raster>``.
 
 import argparse
 import dataclasses
+import json
 import math
 import sys
 import time
@@ -120,7 +123,9 @@ def _sim_rows(scan: int, schedule: dict):
 def _sim_row(params: SimulationParams, schedule: dict):
     sim = simulate(ErrorCase.MIXTURE, params, np.random.default_rng(7))
     config = _default_config(sim.to_config().experiment, schedule)
-    truth = _sim_truth(sim) if params.dose_e_per_A2 is not None else None
+    truth = None
+    if params.dose_e_per_A2 is not None:
+        truth = dict(_sim_truth(sim), jitter_sigma_A=params.errors.jitter_sigma_A)
     return dataset_from_simulation(sim), config, truth
 
 
@@ -167,7 +172,9 @@ def _shared_row(path, dose, schedule, iterations, cache):
         # Counted file: the measured pattern sums give the counts per unit |Ψ|².
         scale = float(np.mean(np.sum(dataset.patterns, axis=(1, 2), dtype=np.float64))
                       / np.mean(np.sum(model, axis=(1, 2))))
-        truth = dict(ref, dose_scale=scale)
+        with h5py.File(path, "r") as f:
+            jitter = float(json.loads(f.attrs["error_params_json"])["noise_sigma_A"])
+        truth = dict(ref, dose_scale=scale, jitter_sigma_A=jitter)
     return dataset, config, truth
 
 
@@ -196,6 +203,18 @@ def _calibration_summary(record: dict | None, true_matrix: np.ndarray) -> str:
     rot = cal.rotation_deg - true.rotation_deg
     scale = 100.0 * (cal.scale / true.scale - 1.0)
     return f"applied rot{rot:+.2f}° scale{scale:+.1f}%"
+
+
+def _jitter_bayes_bound_A(fisher: np.ndarray, jitter_sigma_A: float) -> float:
+    """The van Trees bound of the jitter alone: ``sqrt(mean trace (F + I/σ²)⁻¹)`` (Å).
+
+    The jitter is independent between positions, normal with ``σ`` per axis: no constraint can
+    pool it, and no estimator, whatever prior it uses, has a smaller mean squared error on it.
+    The pooled classes (affine, lines, smooth) add to any residual, so a residual below this
+    is not possible on average; a target below it cannot be met on that data.
+    """
+    prior = np.eye(2) / max(jitter_sigma_A, 1e-12) ** 2
+    return float(np.sqrt(np.mean(np.trace(np.linalg.inv(fisher + prior), axis1=1, axis2=2))))
 
 
 def _fmt(value: float | None, width: int, digits: int) -> str:
@@ -239,7 +258,8 @@ def main(argv=None) -> int:
           f"{'quick: 16x16 simulator scans' if args.quick else 'full'}")
     header = (f"{'dataset':<20} {'dose':>6} {'df_A':>5} {'nominal':>7} "
               + " ".join(f"{m:>7}" for m in MODES)
-              + f" {'crb_A':>7} {'rot_deg':>7} {'scl_%':>6} {'gd/crb':>6} {'icgd/crb':>8}"
+              + f" {'crb_A':>7} {'bayes_A':>7} {'rot_deg':>7} {'scl_%':>6}"
+              + f" {'gd/crb':>6} {'icgd/crb':>8}"
               + f" {'cal_start':>9} {'seconds':>7} {'up':>3}  calibration")
     print(header)
     sources: dict[str, str] = {}
@@ -269,13 +289,14 @@ def main(argv=None) -> int:
         factor = f"{'a' if chosen.get('rule') == 'auto' else ''}{chosen.get('factor', '?')}"
         cal_start = rms_error_A(icgd.positions_calibrated_A, true)
         never_worse &= cal_start <= nominal + 1e-9
-        crb = rot = scl = None
+        crb = rot = scl = bayes = None
         if truth is not None:
             bound = scan_bound(truth["object"], truth["probe"], true, dataset.positions_nominal_A,
                                truth["origin_A"], truth["pixel_A"],
                                dose_scale=truth["dose_scale"], detector_px=truth["detector_px"],
                                matrix=_affine_of(dataset.positions_nominal_A, true))
             crb, rot, scl = bound.rms_A, bound.affine.rotation_deg, bound.affine.scale_percent
+            bayes = _jitter_bayes_bound_A(bound.fisher, truth["jitter_sigma_A"])
             sources[name] = truth["source"]
         calibration = _calibration_summary(icgd.calibration,
                                            _affine_of(dataset.positions_nominal_A, true))
@@ -287,7 +308,7 @@ def main(argv=None) -> int:
         print(f"{name:<20} {dose_text:>6} {defocus:5.0f} {nominal:7.4f} "
               + " ".join(_fmt(residual[m], 7, 4) if math.isfinite(residual[m])
                          else f"{'refused':>7}" for m in MODES)
-              + f" {_fmt(crb, 7, 4)} {_fmt(rot, 7, 4)} {_fmt(scl, 6, 3)}"
+              + f" {_fmt(crb, 7, 4)} {_fmt(bayes, 7, 4)} {_fmt(rot, 7, 4)} {_fmt(scl, 6, 3)}"
               + f" {_fmt(ratio['gd'], 6, 1)} {_fmt(ratio['icgd'], 8, 1)}"
               + f" {cal_start:9.4f} {seconds:7.1f} {factor:>3}  {calibration}", flush=True)
         if dose == 1e5:

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from icgd_core.config import ReconstructionConfig
-from icgd_core.constraints import cramer_rao_A2, jitter_prior
+from icgd_core.constraints import cramer_rao_A2, jitter_prior, jitter_weights
 from icgd_core.simulate import ErrorCase
 from icgd_core.simulate.writer import dataset_from_simulation
 from icgd_core.workflow import reconstruct
@@ -54,6 +54,23 @@ def test_jitter_prior_without_jitter_shrinks_everything():
     bound = rng.uniform(0.2, 3.0, (2000, 2)) * 0.05**2
     prior = jitter_prior(rng.normal(0, np.sqrt(bound)), bound)
     assert np.all(prior.variance_A2 < 0.1 * np.mean(bound))
+
+
+def test_jitter_prior_keeps_a_jitter_far_above_a_uniform_bound():
+    """A defocused probe at high dose: ``v`` nearly the same everywhere and tiny against the
+    jitter. The jitter is determined (its estimates' spread is 27× the noise's), so its spread
+    must come back and the weights stay near one; a regression of ``ê²`` on ``v`` has no slope
+    to fit there and zeroed it on simulated 200 Å defocus data."""
+    s = np.array([0.1, 0.08])
+    for seed in range(6):  # the regression's slope is noise here: seed 1 gave κ = 1178, s = 0
+        rng = np.random.default_rng(seed)
+        bound = rng.uniform(0.95, 1.05, (1024, 2)) * 0.003**2  # Å²
+        estimate = rng.normal(0, s, (1024, 2)) + rng.normal(0, np.sqrt(2.0 * bound))
+        prior = jitter_prior(estimate, bound)
+        np.testing.assert_allclose(np.sqrt(prior.variance_A2), s, rtol=0.1)
+        assert 1.0 <= prior.information_factor <= 10.0
+        # κ ≤ 10: every weight ≥ 0.08² / (0.08² + 10 · 1.05 · 0.003²) = 0.985
+        assert np.all(jitter_weights(prior, bound) > 0.98)
 
 
 def test_cramer_rao_is_infinite_without_information():

@@ -1,0 +1,95 @@
+"""A defocused probe is held while stage 2's affine constraint runs (``affine.probe = auto``).
+
+With a defocused probe, a change of its defocus and a uniform scaling of the scan (with the
+object) give nearly the same patterns. If stage 2 refines the probe while the affine
+constraint amplifies the uniform part of every GD step (W_A = 4), the scan's scale follows the
+probe's drift. Ground truth from the simulator's mixture (16 × 16 raster at 0.3 Å, sharp
+columns σ 0.15 Å on a 2× exit-wave grid, 200 Å defocus, 1e5 e/Å² = 9000 electrons per
+position, seed 7; A 10 / B 60 / C 80 / final 10; calibration off). Measured: the nominal
+raster's error is 0.262 Å RMS, of which the affine part is 0.122 Å; refining the probe in
+stage 2 grows the affine part to 0.31 Å (worse than doing nothing), holding it brings it to
+0.07 Å.
+
+The assertions are the issue's "never worse", for the whole error and for its affine part: the
+class the constraint pools must end closer to the truth than the nominal raster.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from icgd_core.config import ProbeDuringAffine, ReconstructionConfig
+from icgd_core.simulate import CrystalParams, ErrorCase, SimulationParams, simulate
+from icgd_core.simulate.writer import dataset_from_simulation
+from icgd_core.workflow import reconstruct
+from icgd_core.workflow_start import probe_hold_reason
+
+SCHEDULE = {"A": 10, "B": 60, "C": 80, "final": 10}
+
+
+def _rms_A(error: np.ndarray) -> float:
+    error = error - error.mean(axis=0)
+    return float(np.sqrt(np.mean(np.sum(error**2, axis=1))))
+
+
+def _affine_part_A(error: np.ndarray, nominal_A: np.ndarray) -> float:
+    """RMS of the least-squares affine field (in the nominal coordinates) of an error field."""
+    design = np.column_stack([nominal_A - nominal_A.mean(axis=0), np.ones(len(nominal_A))])
+    coef, *_ = np.linalg.lstsq(design, error, rcond=None)
+    return _rms_A(design @ coef)
+
+
+@pytest.fixture(scope="module")
+def defocused():
+    params = SimulationParams(
+        scan_shape=(16, 16), crystal=CrystalParams(column_sigma_A=0.15), oversample=2,
+        dose_e_per_A2=1e5, defocus_A=200.0,
+    )
+    sim = simulate(ErrorCase.MIXTURE, params, np.random.default_rng(7))
+    return sim, dataset_from_simulation(sim)
+
+
+def _run(sim, dataset, probe: ProbeDuringAffine):
+    base = sim.to_config().model_dump(mode="json")
+    base.update(schedule=SCHEDULE, calibration={"enabled": False}, mode="icgd")
+    base["affine"]["probe"] = probe.value
+    messages: list[str] = []
+    config = ReconstructionConfig.model_validate(base)
+    result = reconstruct(dataset, config,
+                         callback=lambda r: messages.append(r.message) if r.message else None)
+    return config, result, messages
+
+
+@pytest.mark.slow
+def test_a_defocused_probe_is_held_and_the_scan_scale_stays_put(defocused):
+    sim, dataset = defocused
+    true, nominal = dataset.positions_true_A, dataset.positions_nominal_A
+    start = _rms_A(nominal - true)
+    start_affine = _affine_part_A(nominal - true, nominal)
+
+    config, held, messages = _run(sim, dataset, ProbeDuringAffine.AUTO)
+    assert probe_hold_reason(config) is not None
+    assert any("held during stage 2" in m for m in messages), messages
+    assert _rms_A(held.positions_final_A - true) < start
+    assert _affine_part_A(held.positions_final_A - true, nominal) < start_affine
+
+    # The failure the hold prevents: refined in stage 2, the probe drags the scale along.
+    _, refined, _ = _run(sim, dataset, ProbeDuringAffine.REFINE)
+    assert _affine_part_A(refined.positions_final_A - true, nominal) > start_affine
+
+
+def test_auto_refines_an_in_focus_probe_and_holds_a_defocused_one(defocused):
+    sim, _ = defocused
+    base = sim.to_config().model_dump(mode="json")
+    depth_A = 0.041757 / 0.030**2  # λ / α² at 80 keV, 30 mrad: 46 Å
+    for defocus_A, held in ((0.0, False), (0.9 * depth_A, False), (1.1 * depth_A, True),
+                            (-1.1 * depth_A, True)):
+        base["experiment"]["defocus_A"] = defocus_A
+        config = ReconstructionConfig.model_validate(base)
+        assert (probe_hold_reason(config) is not None) is held, defocus_A
+    base["experiment"]["defocus_A"] = 0.0
+    base["affine"]["probe"] = "hold"
+    assert probe_hold_reason(ReconstructionConfig.model_validate(base)) is not None
+    base["mode"] = "gd"
+    assert probe_hold_reason(ReconstructionConfig.model_validate(base)) is None
