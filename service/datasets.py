@@ -143,11 +143,14 @@ class DatasetDocument(BaseModel):
     name: str
     owner: str
     status: DatasetStatus
-    """``uploading`` → ``probing`` (sha256 check, format probe) → ``ready`` | ``invalid``."""
+    """``uploading`` → ``probing`` (sha256 check, format probe) → ``verifying`` (a worker
+    scans every value; jobs may already be submitted, they start once it is ``ready``) →
+    ``ready`` | ``invalid``."""
     reason: str | None
     """Why the dataset is ``invalid``, and what to do."""
     info: dict[str, Any] | None
-    """The format probe's findings (format, shape, dtype, scan and detector shape)."""
+    """The format probe's findings (format, shape, dtype, scan and detector shape); once
+    ``ready``, ``values_checked`` is true (the worker's value scan found nothing wrong)."""
     files: list[DatasetFileDocument]
     metadata: dict[str, Any]
     created: datetime
@@ -271,7 +274,8 @@ async def create_dataset(
     body: DatasetCreate, request: Request, response: Response, state: StateDep, user: CurrentUser
 ) -> DatasetDocument:
     """Declare the files (name, size, sha256) and PATCH each to its ``upload_url`` with tus;
-    the dataset becomes ``ready`` (or ``invalid`` with the reason) after the last byte."""
+    after the last byte the dataset is ``verifying`` (or ``invalid`` with the reason), then
+    ``ready`` once a worker has scanned its values."""
     _check_data_hints(body.metadata)
     if body.source is not None:
         path, size = await off_loop(resolve_source, state, body.source.path)
@@ -357,7 +361,8 @@ async def _owned(state: ServiceState, dataset_id: str, user: str) -> Dataset:
 async def get_dataset(
     dataset_id: str, request: Request, state: StateDep, user: CurrentUser
 ) -> DatasetDocument:
-    """Poll this after the last PATCH: ``probing`` → ``ready`` or ``invalid`` (see ``reason``)."""
+    """Poll this after the last PATCH: ``probing`` → ``verifying`` → ``ready``, or ``invalid``
+    (see ``reason``) at either step."""
     dataset = await _owned(state, dataset_id, user)
     uploads = await off_loop(state.store.list_uploads, dataset.id)
     if dataset.status is DatasetStatus.UPLOADING and any(

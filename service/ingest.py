@@ -1,8 +1,11 @@
-"""From received bytes to a usable dataset: whole-file sha256, move into place, format probe.
+"""From received bytes to a dataset a worker verifies: whole-file sha256, move into place,
+light format probe (no value is read) → ``verifying``, or ``invalid`` with the reason.
 
+The full value scan (every frame, for NaN/Inf and empty patterns) is a worker's job
+(:mod:`worker.verify`): the dataset stays ``verifying`` until a worker has run it.
 Everything here is blocking (disk, hashing, waiting for the probe) and runs in a worker
-thread; the probe itself, which reads user data, runs in a bounded child process
-(:mod:`service.probe_runner`), so the API process never does unbounded work on an upload.
+thread; the probe itself, which reads a file's headers, runs in a bounded child process
+(:mod:`worker.probe_runner`), so the API process never does unbounded work on an upload.
 """
 
 import hashlib
@@ -13,8 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from icgd_core.io.fileset import data_file, read_files
-from service.probe_runner import ProbeLimits, probe_limits, run_probe
 from service.settings import Settings
+from worker.probe_runner import ProbeLimits, probe_limits, run_probe
 from worker.store import Dataset, DatasetStatus, JobStore
 
 __all__ = [
@@ -72,12 +75,12 @@ def probe_limits_for(dataset: Dataset, settings: Settings | None = None) -> Prob
 
 
 def probe_dataset(
-    dataset: Dataset, limits: ProbeLimits | None = None
+    dataset: Dataset, limits: ProbeLimits | None = None, *, values: bool = False
 ) -> tuple[dict[str, Any] | None, str | None]:
     """Probe the dataset's data file (whatever its place in ``files``; its header is found
-    beside it) and scan its values in a bounded child process (:mod:`service.probe_runner`),
-    which first checks that the readers open only the dataset's own files:
-    ``(info, None)`` or ``(None, reason)``. Blocks."""
+    beside it) and, with ``values``, scan every value, in a bounded child process
+    (:mod:`worker.probe_runner`), which first checks that the readers open only the dataset's
+    own files: ``(info, None)`` or ``(None, reason)``. Blocks."""
     if not dataset.files:
         return None, "the dataset has no files"
     entry = data_file(dataset.files)
@@ -88,7 +91,7 @@ def probe_dataset(
     if limits is None:
         limits = probe_limits_for(dataset)
     outcome = run_probe(
-        entry["path"], entry["name"], data, values=True, limits=limits, files=dataset.files
+        entry["path"], entry["name"], data, values=values, limits=limits, files=dataset.files
     )
     if outcome.info is None:
         return None, outcome.reason
@@ -114,8 +117,8 @@ def finalize_dataset(
     settings: Settings | None = None,
 ) -> Dataset:
     """Verify every uploaded file of a ``probing`` dataset, move it into the dataset folder and
-    probe the format (in a bounded child process); returns the dataset as ``ready`` or
-    ``invalid`` with the reason.
+    probe the format (in a bounded child process, reading no value); returns the dataset as
+    ``verifying`` (a worker scans the values next) or ``invalid`` with the reason.
 
     ``digests`` maps upload ids to sha256 digests already computed while the bytes streamed
     in; other files are hashed here. ``settings`` (the service's ``Settings``) sets the probe's
@@ -149,4 +152,4 @@ def finalize_dataset(
     if refusal is not None:
         _log.info("dataset %s is invalid: %s", dataset_id, refusal)
         return store.update_dataset(dataset_id, DatasetStatus.INVALID, reason=refusal)
-    return store.update_dataset(dataset_id, DatasetStatus.READY, info=info)
+    return store.update_dataset(dataset_id, DatasetStatus.VERIFYING, info=info)

@@ -21,10 +21,10 @@ from icgd_core.memory import check_job_memory, default_memory_limit_bytes
 from service.deps import CurrentUser, off_loop
 from service.ingest import data_config_of
 from service.limits import MAX_LABELS_BYTES, MAX_PAGE_LIMIT, MAX_PAGE_OFFSET, bounded_json
-from service.probe_runner import probe_limits, run_probe
 from service.problems import PROBLEM_RESPONSES, FieldError, Problem, validation_problem
 from service.settings import Settings
 from service.state import ServiceState, StateDep
+from worker.probe_runner import probe_limits, run_probe
 from worker.store import (
     Dataset,
     DatasetStatus,
@@ -57,7 +57,8 @@ class JobCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     dataset_id: str = Field(min_length=1, max_length=64)
-    """A ``ready`` dataset of yours."""
+    """A ``ready`` dataset of yours, or a ``verifying`` one (the job starts once it is
+    ready, and fails if it turns out invalid)."""
     config: ReconstructionConfig
     """The reconstruction config (``GET /v1/config-schema``); a missing ``data`` section is
     taken from the dataset's ``metadata.data``."""
@@ -293,7 +294,8 @@ async def create_job(
     dataset = await off_loop(state.store.get_dataset, body.dataset_id, owner=user)
     if dataset is None:
         raise Problem(404, f"there is no dataset {body.dataset_id!r}", slug="not-found")
-    if dataset.status is not DatasetStatus.READY:
+    # A verifying dataset takes jobs: they wait for its value scan (JobStore.claim).
+    if dataset.status not in (DatasetStatus.READY, DatasetStatus.VERIFYING):
         why = f" ({dataset.reason})" if dataset.reason else ""
         raise Problem(
             409,

@@ -62,14 +62,15 @@ class Settings(BaseSettings):
     write_buffer_bytes: Annotated[int, Field(ge=4096, le=2**30)] = 8 * 2**20
     """Bytes of an upload body gathered in memory before each write to disk."""
     probe_cpu_s: Annotated[float, Field(gt=0, le=86400)] | None = None
-    """CPU seconds the probe of one dataset (format and value scan, in a child process) may
-    use; none = 30 s + 20 s per GiB of the stored file, at most 3600 s."""
+    """CPU seconds the format probe of one dataset (a child process of the service) may use,
+    and the value scan of the workers ``icgd serve`` starts; none = 30 s + 20 s per GiB of the
+    stored file, at most 3600 s."""
     probe_memory_bytes: Annotated[int, Field(ge=2**29)] = 2 * 2**30
     """Address space the probe child of one dataset may use."""
     probe_wall_s: Annotated[float, Field(gt=0, le=172800)] | None = None
     """Wall-clock seconds before a probe child is killed; none = twice its CPU time + 60 s."""
     max_concurrent_probes: Annotated[int, Field(ge=1, le=64)] = 2
-    """Probe children (format and value scans) that may run at once; more wait their turn, so
+    """Format-probe children that may run at once; more wait their turn, so
     that many uploads finishing together cannot take more than this many × probe memory."""
     max_job_memory_bytes: Annotated[int, Field(ge=2**26)] | None = None
     """Largest estimated peak memory of a job accepted at submission; none = 75 % of this

@@ -43,10 +43,33 @@ def test_store_imports_only_stdlib_and_driver():
         assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"
 
 
-def test_service_uses_only_the_store_from_worker():
+# The service uses the job store, and the bounded probe child that it shares with the worker's
+# value scan (one home: worker.probe_runner, standard library + worker.store.layout only).
+_SERVICE_FROM_WORKER = ("worker.store", "worker.probe_runner")
+
+
+def test_service_uses_only_the_store_and_the_probe_runner_from_worker():
     for path, names in _imports("service").items():
-        bad = {n for n in names if n.split(".")[0] == "worker" and not n.startswith("worker.store")}
+        mine = {n for n in names if n.split(".")[0] == "worker"}
+        bad = {n for n in mine if not n.startswith(_SERVICE_FROM_WORKER)}
         assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"
+
+
+def test_the_probe_runner_imports_the_core_only_in_its_child():
+    """Top-level imports of worker.probe_runner: the standard library and worker.store."""
+    tree = ast.parse((ROOT / "worker" / "probe_runner.py").read_text())
+    names: set[str] = set()
+    for node in tree.body:
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+    bad = {
+        n
+        for n in names
+        if n.split(".")[0] not in sys.stdlib_module_names and not n.startswith("worker.store")
+    }
+    assert not bad, f"worker/probe_runner.py imports {sorted(bad)} at module level"
 
 
 @pytest.mark.parametrize("module", ["icgd", "icgd.client", "icgd.cli"])

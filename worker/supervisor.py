@@ -16,6 +16,11 @@ While a child lives, the supervisor renews its lease too (the child may be impor
 a large dataset or inside one long iteration); an expired lease therefore means the host or
 the supervisor is gone.  The supervisor imports neither NumPy nor the numerical core.
 
+Beside the job slots, one thread verifies uploads (`worker.verify.Verifier`): it claims the
+`verifying` datasets one at a time and scans their values in a bounded child; the jobs queued
+on such a dataset are not claimed until it is ready.  `stop()` stops that scan too.  The
+verifier keeps its own time (the system clock): the injected clock drives the job loop only.
+
 Every interval (polling, sweeps, lease renewal, grace periods) is measured on an injectable
 `worker._protocol.Clock`, the real one by default.  The job's message and error never carry
 server paths: the attempt's log file is named in the server's own log only.
@@ -39,6 +44,7 @@ from typing import IO
 from worker._protocol import SPEC_ENV, SYSTEM_CLOCK, ChildExit, ChildSpec, Clock
 from worker.store import ErrorKind, Job, JobStatus, JobStore, StoreError, open_store
 from worker.store.layout import Layout
+from worker.verify import Verifier, VerifySettings
 
 __all__ = ["Supervisor", "WorkerSettings", "describe_exit", "serve"]
 
@@ -46,6 +52,8 @@ _log = logging.getLogger("icgd.worker")
 
 _SHUTDOWN_POLL_S = 0.05
 """How often `stop()` looks whether the children have exited, while they checkpoint."""
+_VERIFY_POLL_MIN_S = 0.25
+"""The verifier looks for `verifying` datasets at most this often (it writes to the store)."""
 
 
 @dataclass(frozen=True)
@@ -139,9 +147,12 @@ class Supervisor:
         name: str | None = None,
         python: str = sys.executable,
         clock: Clock = SYSTEM_CLOCK,
+        verify: VerifySettings | None = None,
     ) -> None:
         """`python`: the interpreter that runs `-m worker.child`; `clock`: the time source of
-        every interval in `settings` (polling, sweeps, lease renewal, grace periods)."""
+        every interval in `settings` (polling, sweeps, lease renewal, grace periods);
+        `verify`: the value scan's settings (default: `settings`' lease, its poll interval but
+        at least a quarter second, the default limits)."""
         if isinstance(slots, bool) or not isinstance(slots, int) or slots < 1:
             raise ValueError(f"slots must be an integer >= 1, got {slots!r}")
         self._url = store_url
@@ -157,6 +168,10 @@ class Supervisor:
         self._lock = threading.Lock()
         self._claims = 0
         self._stopping = False
+        self._verify = verify or VerifySettings(
+            lease_s=self._settings.lease_s,
+            poll_s=max(self._settings.poll_s, _VERIFY_POLL_MIN_S),
+        )
 
     @property
     def name(self) -> str:
@@ -179,6 +194,10 @@ class Supervisor:
         store = open_store(self._url)
         _log.info("worker %s: %d slot(s), storage %s", self._name, self._n_slots, self._storage)
         last_sweep = -float("inf")
+        verifier = threading.Thread(
+            target=self._verify_uploads, name=f"icgd-verify-{self._name}", daemon=True
+        )
+        verifier.start()
         try:
             while not self._stop.is_set():
                 try:
@@ -195,9 +214,23 @@ class Supervisor:
                     _log.exception("worker loop error (continuing)")
                 self._clock.wait(self._stop, self._settings.poll_s)
         finally:
+            self._stop.set()  # the verifier stops (and gives back) its scan too
             self._shutdown(store)
+            verifier.join()
             store.close()
             _log.info("worker %s stopped", self._name)
+
+    def _verify_uploads(self) -> None:
+        """The verifier thread: value scans of `verifying` datasets until `stop()`."""
+        try:
+            store = open_store(self._url)
+        except StoreError as exc:
+            _log.error("worker %s: no value scans, the job store failed: %s", self._name, exc)
+            return
+        try:
+            Verifier(store, self._name, self._verify).run(self._stop)
+        finally:
+            store.close()
 
     def _fill(self, store: JobStore) -> None:
         while len(self._slots) < self._n_slots and not self._stop.is_set():

@@ -104,8 +104,17 @@ def _run(args: argparse.Namespace) -> int:
     try:
         if args.workers:
             from worker.supervisor import Supervisor
+            from worker.verify import VerifySettings
 
-            supervisor = Supervisor(settings.store_url, str(storage), slots=args.workers)
+            # The same probe limits bound the workers' value scans of uploads.
+            verify = VerifySettings(
+                cpu_s=settings.probe_cpu_s,
+                memory_bytes=settings.probe_memory_bytes,
+                wall_s=settings.probe_wall_s,
+            )
+            supervisor = Supervisor(
+                settings.store_url, str(storage), slots=args.workers, verify=verify
+            )
             supervisor_thread = threading.Thread(
                 target=supervisor.run, name="icgd-supervisor", daemon=True
             )

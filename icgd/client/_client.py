@@ -12,7 +12,13 @@ import httpx
 
 from icgd.client._http import RetryPolicy, Transport, resolve_token, resolve_url
 from icgd.client._jobs import Dataset, Job
-from icgd.client._upload import ResumeFile, UploadOptions, default_resume_file, upload_files
+from icgd.client._upload import (
+    ResumeFile,
+    UploadOptions,
+    default_resume_file,
+    upload_files,
+    wait_ready,
+)
 
 __all__ = ["Client", "ClientOptions", "load_config"]
 
@@ -114,11 +120,12 @@ class Client:
         name: str | None = None,
         progress: bool = True,
     ) -> Dataset:
-        """Upload files as one dataset and return it once the server has verified it.
+        """Upload files as one dataset and return it once it is ``ready``: the server has
+        checked the sha256 and the format, and a worker has scanned every value.
 
         Resumable: after an interruption, the same call (in any later process) continues
         where the server's copy ends. Raises :class:`DatasetInvalid` with the server's reason
-        when the format probe rejects the data.
+        when the format probe or the value scan rejects the data.
         """
         if isinstance(paths, str | os.PathLike):
             paths = [paths]
@@ -138,6 +145,14 @@ class Client:
         return Dataset.from_document(
             self._transport.request("GET", f"/v1/datasets/{dataset_id}").json()
         )
+
+    def wait_ready(self, dataset: Dataset | str) -> Dataset:
+        """Wait until ``dataset`` is ``ready`` (``probing`` and ``verifying`` are not yet),
+        for at most ``options.upload.ready_timeout_s``; :class:`DatasetInvalid` with the
+        server's reason when it turns out invalid. A job may be submitted before: it starts
+        once the dataset is ready."""
+        dataset_id = dataset.id if isinstance(dataset, Dataset) else str(dataset)
+        return Dataset.from_document(wait_ready(self._transport, dataset_id, self.options.upload))
 
     def submit(
         self,

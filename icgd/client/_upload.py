@@ -36,7 +36,14 @@ from icgd.client.errors import (
     UploadFailed,
 )
 
-__all__ = ["LocalFile", "ResumeFile", "UploadOptions", "default_resume_file", "upload_files"]
+__all__ = [
+    "LocalFile",
+    "ResumeFile",
+    "UploadOptions",
+    "default_resume_file",
+    "upload_files",
+    "wait_ready",
+]
 
 TUS_VERSION = "1.0.0"
 _TUS = {"Tus-Resumable": TUS_VERSION}
@@ -52,7 +59,8 @@ class UploadOptions:
     chunk_bytes: int = 8 << 20
     """Bytes per PATCH request (each carries its own sha256 checksum)."""
     ready_timeout_s: float = 3600.0
-    """How long to wait for the server's verification and format probe, seconds."""
+    """How long to wait for the dataset to be ready (the server's sha256 check and format
+    probe, then a worker's scan of every value), seconds."""
     poll_interval_s: float = 0.5
     """Longest pause between dataset status polls, seconds."""
 
@@ -343,10 +351,19 @@ def _send_file(
     file.check_unchanged()
 
 
-def _wait_ready(
-    transport: Transport, dataset_id: str, options: UploadOptions
-) -> dict[str, Any]:
-    """Poll the dataset until the server has verified and probed it."""
+_NOT_YET_READY = {
+    "uploading": "waiting for the rest of its bytes",
+    "probing": "checking the sha256 and the format",
+    "verifying": "a worker is scanning every value",
+}
+"""The dataset statuses that may still become ``ready``, and what the server is doing."""
+
+
+def wait_ready(transport: Transport, dataset_id: str, options: UploadOptions) -> dict[str, Any]:
+    """Poll the dataset until it is ``ready`` (checked by the server, values scanned by a
+    worker) and return its document; ``uploading``, ``probing`` and ``verifying`` are not yet
+    ready. Raise :class:`DatasetInvalid` with the reason, :class:`IcgdError` after
+    ``options.ready_timeout_s``."""
     deadline = time.monotonic() + options.ready_timeout_s
     pause = 0.05
     while True:
@@ -357,9 +374,10 @@ def _wait_ready(
         if status == "invalid":
             raise DatasetInvalid(dataset_id, str(document.get("reason") or "no reason"), document)
         if time.monotonic() > deadline:
+            doing = _NOT_YET_READY.get(str(status), "in a state this client does not know")
             raise IcgdError(
                 f"dataset {dataset_id} is still {status!r} after {options.ready_timeout_s:.0f} s "
-                "(the server is verifying or probing it); check again with `icgd status`"
+                f"({doing}); check again with `icgd status`"
             )
         time.sleep(pause)
         pause = min(options.poll_interval_s, pause * 2)
@@ -376,7 +394,8 @@ def upload_files(
     resume: ResumeFile,
 ) -> dict[str, Any]:
     """Upload ``paths`` as one dataset (resuming an earlier attempt) and return the server's
-    dataset document once it is ``ready``; raise :class:`DatasetInvalid` with the reason."""
+    dataset document once it is ``ready`` (:func:`wait_ready`); raise
+    :class:`DatasetInvalid` with the reason."""
     files = _local_files(paths, progress)
     resumed = _try_resume(transport, files, resume)
     if resumed is None:
@@ -403,7 +422,7 @@ def upload_files(
             _send_file(transport, f, urls[f.name], offsets[f.name], options, bar.update)
     keys = [f.resume_key(transport.url) for f in files]
     try:
-        document = _wait_ready(transport, dataset_id, options)
+        document = wait_ready(transport, dataset_id, options)
     except DatasetInvalid:
         resume.update({}, drop=keys)
         raise

@@ -106,7 +106,8 @@ class UploadFailed(IcgdError):
 
 
 class DatasetInvalid(IcgdError):
-    """The upload finished but the server's format probe rejected the dataset."""
+    """The upload finished but the server's format probe, or a worker's scan of its values,
+    rejected the dataset."""
 
     def __init__(self, dataset_id: str, reason: str, document: dict[str, Any]):
         self.dataset_id = dataset_id

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import contextlib
 import hashlib
 import json
 import socket
@@ -42,11 +43,39 @@ class LiveServer:
 
 
 @contextmanager
+def _verifier(config: Settings) -> Iterator[None]:
+    """A worker's verify step (a real ``Verifier`` on the server's store, in a thread) while
+    the block runs, bounded by the server's probe limits as ``icgd serve`` bounds it."""
+    from worker.verify import Verifier, VerifySettings
+
+    settings = VerifySettings(
+        poll_s=0.05,
+        cpu_s=config.probe_cpu_s,
+        memory_bytes=config.probe_memory_bytes,
+        wall_s=config.probe_wall_s,
+    )
+    stop = threading.Event()
+    store = open_store(config.store_url)
+    thread = threading.Thread(
+        target=Verifier(store, "test-verifier", settings).run, args=(stop,), daemon=True
+    )
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(60)
+        store.close()
+
+
+@contextmanager
 def live_server(
-    storage: Path, tokens: dict[str, str] | None = None, **settings: Any
+    storage: Path, tokens: dict[str, str] | None = None, *, verifier: bool = True, **settings: Any
 ) -> Iterator[LiveServer]:
     """Serve a new app with uvicorn on a free loopback port; ``tokens`` (name → user) are
-    filled with tokens created in the store before the server starts."""
+    filled with tokens created in the store before the server starts. With ``verifier``, a
+    worker's verify step runs beside it, so uploads go on from ``verifying`` to ``ready``
+    (or ``invalid``) as with ``icgd serve``."""
     storage.mkdir(parents=True, exist_ok=True)
     config = Settings(storage_dir=storage, **settings)
     store = open_store(config.store_url)
@@ -66,7 +95,8 @@ def live_server(
             raise RuntimeError("the test server did not start")
         time.sleep(0.01)
     try:
-        yield LiveServer(f"http://127.0.0.1:{port}", storage, store, config)
+        with _verifier(config) if verifier else contextlib.nullcontext():
+            yield LiveServer(f"http://127.0.0.1:{port}", storage, store, config)
     finally:
         server.should_exit = True
         thread.join(timeout=20)
@@ -138,12 +168,18 @@ def upload(
     return wait_dataset(client, doc["id"])
 
 
-def wait_dataset(client: httpx.Client, dataset_id: str, timeout_s: float = 30.0) -> dict:
-    """Poll a dataset until it is ready or invalid."""
+def wait_dataset(
+    client: httpx.Client,
+    dataset_id: str,
+    timeout_s: float = 30.0,
+    until: tuple[str, ...] = ("ready", "invalid"),
+) -> dict:
+    """Poll a dataset until its status is one of ``until``: by default ready or invalid
+    (``probing`` and ``verifying`` are not yet: a worker's value scan comes last)."""
     deadline = time.monotonic() + timeout_s
     while True:
         doc = client.get(f"/v1/datasets/{dataset_id}").json()
-        if doc["status"] in ("ready", "invalid"):
+        if doc["status"] in until:
             return doc
         assert time.monotonic() < deadline, f"dataset still {doc['status']}"
         time.sleep(0.05)

@@ -1,5 +1,6 @@
 """The API process never reads user data beyond a signature: the dataset probe and value scan
-run in a child bounded in CPU time, memory and wall-clock time (issue #10, item 1)."""
+run in a child bounded in CPU time, memory and wall-clock time (issue #10, item 1); the value
+scan of an upload is a worker's verify step (issue #12, item 4)."""
 
 from __future__ import annotations
 
@@ -15,9 +16,10 @@ from _service_testkit import datacube, example_config, h5_bytes, upload
 
 from icgd_core.config import DataConfig
 from service.ingest import finalize_dataset, probe_dataset
-from service.probe_runner import ProbeLimits, probe_limits, run_probe
 from service.settings import Settings
+from worker.probe_runner import ProbeLimits, probe_limits, run_probe
 from worker.store import open_store
+from worker.verify import Verifier, VerifySettings
 
 
 @pytest.fixture
@@ -75,19 +77,23 @@ def test_a_file_expensive_to_read_is_stopped_by_the_cpu_limit(store, tmp_path):
     path = _dense_h5(tmp_path / "counted.h5")
     record = _record(store, path)
     before = _cpu_self()
-    info, reason = probe_dataset(record, ProbeLimits(cpu_s=1, memory_bytes=2 * 2**30, wall_s=60))
+    limits = ProbeLimits(cpu_s=1, memory_bytes=2 * 2**30, wall_s=60)
+    info, reason = probe_dataset(record, limits, values=True)
     assert info is None
     assert "upload.h5: reading the file took more than 1 s of CPU" in reason
     assert str(path) not in reason
     assert _cpu_self() - before < 1.0  # the reading happened elsewhere
 
 
-def test_the_settings_set_the_limits_and_the_dataset_turns_invalid(store, tmp_path):
+def test_the_service_probes_lightly_and_the_worker_scan_is_bounded(store, tmp_path):
     path = _dense_h5(tmp_path / "counted.h5")
     record = _record(store, path)
     store.update_dataset(record.id, "probing")
     settings = Settings(storage_dir=tmp_path / "s", probe_cpu_s=1)
-    done = finalize_dataset(store, record.id, {}, settings)
+    probed = finalize_dataset(store, record.id, {}, settings)
+    assert probed.status == "verifying", probed.reason  # no value read: 1 s of CPU is plenty
+    assert probed.info["n_frames"] > 0
+    done = Verifier(store, "w", VerifySettings(cpu_s=1)).verify_next()
     assert done.status == "invalid"
     assert "took more than 1 s of CPU" in done.reason
 
@@ -98,7 +104,7 @@ def test_the_memory_limit_makes_the_dataset_invalid_not_a_crash(store, tmp_path)
         f.create_dataset("datacube", data=np.ones((1, 4096, 4096), "f4"))
     record = _record(store, path)
     limits = ProbeLimits(cpu_s=60, memory_bytes=300 * 2**20, wall_s=120)
-    info, reason = probe_dataset(record, limits)
+    info, reason = probe_dataset(record, limits, values=True)
     assert info is None
     assert "memory" in reason
     assert "0.293 GiB" in reason

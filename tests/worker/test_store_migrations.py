@@ -9,7 +9,8 @@ import pytest
 
 from worker.store import JobStatus, StoreUnavailable, TokenStatus, open_store
 
-LATEST = 3
+LATEST = 4
+VERSIONS = list(range(1, LATEST + 1))
 
 
 def _dialect(url: str) -> str:
@@ -91,7 +92,7 @@ def test_version_1_database_is_upgraded_keeping_its_rows(store_url: str, raw_sql
         claimed = store.claim("w1", 30)  # the upgraded database works
         assert (claimed.id, claimed.status) == ("job1", JobStatus.RUNNING)
     versions = [r[0] for r in raw_sql(store_url, "SELECT version FROM schema_version")]
-    assert sorted(versions) == [1, 2, 3]
+    assert sorted(versions) == VERSIONS
     assert "jobs_status_seq" in _indexes(store_url, raw_sql)
 
 
@@ -126,7 +127,7 @@ def test_version_2_token_keeps_working_after_the_upgrade(store_url: str, raw_sql
         assert store.user_for_token(token) is None
         assert store.count_tokens() == 2
     versions = sorted(r[0] for r in raw_sql(store_url, "SELECT version FROM schema_version"))
-    assert versions == [1, 2, 3]
+    assert versions == VERSIONS
 
 
 def _pg_schema(url: str, raw_sql) -> list[tuple]:
@@ -167,13 +168,13 @@ def test_upgraded_and_fresh_schemas_are_identical(
             assert _pg_schema(fresh_url, raw_sql) == _pg_schema(store_url, raw_sql)
         finally:
             server.drop_database(fresh_url)
-        assert len(upgraded) == 8  # every index of migration 2
+        assert len(upgraded) == 9  # every index of migrations 2 and 4
 
 
 def test_opening_again_applies_nothing(store_url: str, raw_sql) -> None:
     open_store(store_url).close()
     open_store(store_url).close()
-    assert [r[0] for r in raw_sql(store_url, "SELECT version FROM schema_version")] == [1, 2, 3]
+    assert [r[0] for r in raw_sql(store_url, "SELECT version FROM schema_version")] == VERSIONS
 
 
 def test_a_newer_schema_is_refused(store_url: str, raw_sql) -> None:
@@ -181,3 +182,25 @@ def test_a_newer_schema_is_refused(store_url: str, raw_sql) -> None:
     raw_sql(store_url, "INSERT INTO schema_version (version) VALUES (99)")
     with pytest.raises(StoreUnavailable, match=r"schema version 99 .* upgrade icgd"):
         open_store(store_url)
+
+
+def test_version_3_datasets_keep_their_uploads_and_may_then_be_verifying(
+    store_url: str, raw_sql
+) -> None:
+    """Version 4 rebuilds the SQLite datasets table, which uploads refer to (ON DELETE
+    CASCADE): the uploads must survive it, and the new status must be accepted."""
+    _make_version_2(store_url, raw_sql, "t")
+    raw_sql(store_url, _migration_sql(store_url, "0003_token_lifecycle.sql"), script=True)
+    raw_sql(store_url, "INSERT INTO schema_version (version) VALUES (3)")
+    with open_store(store_url) as store:
+        assert store.schema_version() == LATEST
+        assert store.get_upload("up1").offset == 4
+        assert [u.id for u in store.list_uploads("ds1")] == ["up1"]
+        dataset = store.get_dataset("ds1")
+        assert (dataset.status, dataset.verifier_id, dataset.verify_attempt) == ("ready", None, 0)
+        store.update_dataset("ds1", "verifying", info={"format": "npy"})
+        claimed = store.claim_verification("v1", 30)
+        assert (claimed.id, claimed.verifier_id, claimed.verify_attempt) == ("ds1", "v1", 1)
+        store.delete_job("job1")
+        store.delete_dataset("ds1")  # and goes with its uploads, as before
+        assert store.get_upload("up1") is None

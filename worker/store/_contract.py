@@ -75,10 +75,16 @@ class ErrorKind(enum.StrEnum):
 
 
 class DatasetStatus(enum.StrEnum):
-    """Life cycle of a dataset: uploading → probing → ready | invalid."""
+    """Life cycle of a dataset: uploading → probing → verifying → ready | invalid.
+
+    `probing`: the service checks the sha256 and the format (no value is read); `verifying`:
+    a worker scans every value (`JobStore.claim_verification`); jobs may be created on a
+    verifying dataset but start only once it is ready, and fail when it turns invalid.
+    """
 
     UPLOADING = "uploading"
     PROBING = "probing"
+    VERIFYING = "verifying"
     READY = "ready"
     INVALID = "invalid"
 
@@ -141,7 +147,11 @@ class Heartbeat:
 
 @dataclass(frozen=True)
 class Dataset:
-    """An uploaded (or server-side) dataset; `files` are `{name, size, sha256}` dicts."""
+    """An uploaded (or server-side) dataset; `files` are `{name, size, sha256}` dicts.
+
+    While `verifying`, `verifier_id` is the worker scanning its values (None: nobody yet),
+    `verify_lease_expires` when that claim lapses, and `verify_attempt` counts the claims.
+    """
 
     id: str
     owner: str
@@ -153,6 +163,9 @@ class Dataset:
     reason: str | None
     created: datetime
     updated: datetime
+    verifier_id: str | None = None
+    verify_lease_expires: datetime | None = None
+    verify_attempt: int = 0
 
 
 @dataclass(frozen=True)
@@ -215,7 +228,8 @@ class JobStore(ABC):
         labels: dict[str, Any] | None = None,
         max_attempts: int = 3,
     ) -> Job:
-        """Queue a job on `owner`'s dataset; raises NotFound for an unknown dataset."""
+        """Queue a job on `owner`'s dataset; raises NotFound for an unknown dataset and
+        IllegalTransition for an `invalid` one (a `verifying` one is fine: see `claim`)."""
 
     @abstractmethod
     def get_job(self, job_id: str, owner: str | None = None) -> Job | None:
@@ -237,7 +251,8 @@ class JobStore(ABC):
 
     @abstractmethod
     def claim(self, worker_id: str, lease_s: float) -> Job | None:
-        """Atomically take the oldest queued (or lease-expired) job, or None."""
+        """Atomically take the oldest queued (or lease-expired) job, or None; a job whose
+        dataset is still `verifying` waits (it is not taken until the dataset is ready)."""
 
     @abstractmethod
     def heartbeat(
@@ -321,11 +336,45 @@ class JobStore(ABC):
         info: dict[str, Any] | None = None,
         reason: str | None = None,
     ) -> Dataset:
-        """Set the status (and the probe `info` or the `reason` it is invalid)."""
+        """Set the status (and the probe `info` or the `reason` it is invalid); any
+        verifier's claim is dropped. Made `invalid`, its queued jobs fail with `reason`."""
 
     @abstractmethod
     def delete_dataset(self, dataset_id: str) -> Dataset:
         """Delete a dataset and its uploads; refused while a queued/running job uses it."""
+
+    # -- dataset verification (the worker's value scan) -------------------------------
+    @abstractmethod
+    def claim_verification(
+        self, verifier_id: str, lease_s: float, max_attempts: int = 3
+    ) -> Dataset | None:
+        """Atomically take the oldest `verifying` dataset nobody holds (or whose verifier's
+        lease expired) for `verifier_id`, with `verify_attempt + 1`; None when there is none.
+
+        A dataset whose `max_attempts`-th claim lapsed is made `invalid` instead (its
+        verifier keeps dying), with its queued jobs."""
+
+    @abstractmethod
+    def renew_verification(self, dataset_id: str, verifier_id: str, lease_s: float) -> bool:
+        """Extend the holder's lease; False when `verifier_id` no longer holds the dataset
+        (it must stop and record nothing)."""
+
+    @abstractmethod
+    def finish_verification(
+        self,
+        dataset_id: str,
+        verifier_id: str,
+        info: dict[str, Any] | None = None,
+        reason: str | None = None,
+    ) -> Dataset:
+        """The holder's outcome: `ready` with `info` merged into the dataset's info, or
+        (with `reason`) `invalid`, failing its queued jobs with that reason. Exactly one of
+        `info` and `reason`; IllegalTransition unless `verifier_id` holds the dataset."""
+
+    @abstractmethod
+    def release_verification(self, dataset_id: str, verifier_id: str) -> Dataset:
+        """The holder gives the dataset back unverified (it is stopping): the attempt is
+        not counted; IllegalTransition unless `verifier_id` holds it."""
 
     # -- uploads ----------------------------------------------------------------------
     @abstractmethod

@@ -4,8 +4,8 @@ Each status change goes through `_move`, which checks the life-cycle table
 (`_transitions.JOB_TRANSITIONS`) for the actor asking, inside the transaction that locked the
 row.  What becomes of a job whose holder is gone (cancelled, failed `worker_lost`, or queued
 again) is decided once, in `_lost_lease`, for the reclaim sweep and `requeue` alike.  The
-claim locks the oldest queued row (`FOR UPDATE SKIP LOCKED` on PostgreSQL; SQLite's writer
-lock) and moves it in the same transaction.
+claim locks the oldest queued row whose dataset is not `verifying` (`FOR UPDATE SKIP LOCKED`
+on PostgreSQL; SQLite's writer lock) and moves it in the same transaction.
 """
 
 from __future__ import annotations
@@ -15,7 +15,16 @@ from collections.abc import Mapping
 from datetime import datetime, timedelta
 from typing import Any
 
-from ._contract import ErrorKind, Heartbeat, IllegalTransition, Job, JobError, JobStatus, NotFound
+from ._contract import (
+    DatasetStatus,
+    ErrorKind,
+    Heartbeat,
+    IllegalTransition,
+    Job,
+    JobError,
+    JobStatus,
+    NotFound,
+)
 from ._sqlbase import SqlBase, _check_lease, _check_page, _check_text, _choice, _Tx
 from ._transitions import Actor, check_transition
 from .progress_record import ProgressRecord
@@ -28,6 +37,9 @@ _WORKER_LOST_DETAIL = (
     "Submit the job again, with a smaller dataset or a larger worker if it keeps happening."
 )
 _LAST_ATTEMPT_DETAIL = "{reason}; this was the last allowed attempt ({attempt} of {max_attempts})"
+_DATASET_INVALID_DETAIL = (
+    "the dataset {dataset_id} this job waited for turned out invalid: {reason}"
+)
 _REQUEUED_MESSAGE = "attempt {attempt} of {max_attempts} was lost ({reason}); queued to run again"
 
 
@@ -185,11 +197,18 @@ class JobRecords(SqlBase):
         if isinstance(max_attempts, bool) or not isinstance(max_attempts, int) or max_attempts < 1:
             raise ValueError(f"max_attempts must be an integer >= 1, got {max_attempts!r}")
         with self._tx(write=True) as tx:
-            if (
-                tx.one("SELECT id FROM datasets WHERE id = ? AND owner = ?", (dataset_id, owner))
-                is None
-            ):
+            # Locked, so that it cannot turn invalid (failing its queued jobs) meanwhile.
+            dataset = tx.one(
+                "SELECT status, reason FROM datasets WHERE id = ? AND owner = ?" + self._for_update,
+                (dataset_id, owner),
+            )
+            if dataset is None:
                 raise NotFound(f"dataset {dataset_id!r} does not exist (for owner {owner!r})")
+            if dataset["status"] == DatasetStatus.INVALID:
+                raise IllegalTransition(
+                    f"dataset {dataset_id} is invalid ({dataset['reason']}); jobs need a ready"
+                    " dataset"
+                )
             now = self._enc_time(self._now(tx))
             row = tx.one(
                 "INSERT INTO jobs (id, owner, dataset_id, status, config, labels, progress,"
@@ -279,9 +298,11 @@ class JobRecords(SqlBase):
         with self._tx(write=True) as tx:
             now = self._now(tx)
             self._reclaim(tx, now)
-            row = tx.one(
-                f"SELECT * FROM jobs WHERE status = ? ORDER BY seq LIMIT 1{self._skip_locked}",
-                (JobStatus.QUEUED.value,),
+            row = tx.one(  # a job waits while the worker's value scan of its dataset runs
+                "SELECT * FROM jobs WHERE status = ? AND NOT EXISTS (SELECT 1 FROM datasets"
+                " WHERE datasets.id = jobs.dataset_id AND datasets.status = ?)"
+                f" ORDER BY seq LIMIT 1{self._skip_locked}",
+                (JobStatus.QUEUED.value, DatasetStatus.VERIFYING.value),
             )
             if row is None:
                 return None
@@ -377,6 +398,22 @@ class JobRecords(SqlBase):
             self._require_holder(row, worker_id, "requeue")
             out = self._move(tx, row, target, Actor.SUPERVISOR, "requeue", changes)
         return self._job(out)
+
+    def _fail_waiting_jobs(self, tx: _Tx, dataset_id: str, reason: str) -> list[str]:
+        """Fail (`user_error`, the dataset's `reason`) every queued job of a dataset that
+        turned invalid in this transaction; their ids."""
+        rows = tx.rows(
+            "SELECT * FROM jobs WHERE dataset_id = ? AND status = ? ORDER BY seq"
+            + self._for_update,
+            (dataset_id, JobStatus.QUEUED.value),
+        )
+        changes = {
+            "error_kind": ErrorKind.USER_ERROR.value,
+            "error_detail": _DATASET_INVALID_DETAIL.format(dataset_id=dataset_id, reason=reason),
+        }
+        for row in rows:
+            self._move(tx, row, JobStatus.FAILED, Actor.SUPERVISOR, "fail", changes)
+        return [str(row["id"]) for row in rows]
 
     # -- the submitter's requests -----------------------------------------------------
     def request_cancel(self, job_id: str) -> Job:

@@ -20,7 +20,8 @@ class Actor(enum.StrEnum):
 
     `submitter`: the service acting for the job's owner (submit, cancel); `worker`: the
     process holding the job's lease (claim, finish, fail, cancelled, release); `supervisor`:
-    whoever settles a job whose lease was lost (the reclaim sweep, `requeue`).
+    whoever settles a job whose lease was lost (the reclaim sweep, `requeue`) or whose
+    dataset turned out invalid while the job waited for it.
     """
 
     SUBMITTER = "submitter"
@@ -35,6 +36,7 @@ JOB_TRANSITIONS: MappingProxyType[tuple[JobStatus, JobStatus], frozenset[Actor]]
     {
         (_Q, _R): frozenset({Actor.WORKER}),  # claim
         (_Q, _C): frozenset({Actor.SUBMITTER}),  # cancel before it ran
+        (_Q, _F): frozenset({Actor.SUPERVISOR}),  # its dataset's value scan refused it
         (_R, _S): frozenset({Actor.WORKER}),  # finish
         (_R, _F): frozenset({Actor.WORKER, Actor.SUPERVISOR}),  # fail; lost on last attempt
         (_R, _C): frozenset({Actor.WORKER, Actor.SUPERVISOR}),  # cancel honoured; lost

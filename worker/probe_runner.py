@@ -1,12 +1,18 @@
 """The dataset probe, bounded: format probe and value scan of user data in a child process.
 
-The API process never reads user data beyond a file's signature (DESIGN.md §8): the probe
-(``icgd_core.io.probe_file``) and the value scan (``check_values``, which reads every frame)
-run in ``python -m service.probe_runner``, a child whose CPU time (``RLIMIT_CPU``) and
-address space (``RLIMIT_AS``) are limited by the child itself before it imports the readers,
-and which the parent kills after a wall-clock timeout. The request goes in as one JSON object
-on stdin, the answer comes back as one JSON object on stdout. A child stopped by a limit is
-an answer too: the dataset is ``invalid`` with a reason that says which limit and what to do.
+Neither the API process nor the worker supervisor reads user data beyond a file's signature
+(DESIGN.md §8): the probe (``icgd_core.io.probe_file``) and the value scan (``check_values``,
+which reads every frame) run in ``python -m worker.probe_runner``, a child whose CPU time
+(``RLIMIT_CPU``) and address space (``RLIMIT_AS``) are limited by the child itself before it
+imports the readers, and which the parent kills after a wall-clock timeout. The request goes
+in as one JSON object on stdin, the answer comes back as one JSON object on stdout. A child
+stopped by a limit is an answer too: the dataset is ``invalid`` with a reason that says which
+limit and what to do.
+
+One home for both users: the service runs the light probe (``values=False``) when an upload
+is complete and when a job reads a dataset another way; a worker runs the value scan
+(``values=True``, :mod:`worker.verify`). This module imports only the standard library and
+``worker.store.layout`` (the core is imported in the child only), so the service may use it.
 
 :func:`run_probe` blocks (it waits for the child): call it off the event loop.
 """
@@ -19,7 +25,8 @@ import resource
 import signal
 import subprocess
 import sys
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,7 +42,7 @@ __all__ = [
     "run_probe",
 ]
 
-_log = logging.getLogger("icgd.service")
+_log = logging.getLogger("icgd.probe")
 
 _GIB = 2**30
 DEFAULT_PROBE_MEMORY_BYTES = 2 * _GIB
@@ -47,6 +54,7 @@ _WALL_FACTOR = 2.0  # reading may wait on the disk: the wall clock gets twice th
 _WALL_EXTRA_S = 60.0
 _HARD_CPU_EXTRA_S = 5  # SIGXCPU at the soft limit, SIGKILL this much later
 _STDERR_TAIL = 4000
+_WATCH_S = 1.0  # by default, how often a watched child's ``watch`` is asked whether to go on
 # Keep the child's address space small and predictable: one BLAS thread, few malloc arenas.
 _CHILD_ENV = {
     "OPENBLAS_NUM_THREADS": "1",
@@ -68,10 +76,12 @@ class ProbeLimits:
 
 @dataclass(frozen=True)
 class ProbeOutcome:
-    """``info`` (the probe's ``DatasetInfo`` as JSON) or a user-facing ``reason``."""
+    """``info`` (the probe's ``DatasetInfo`` as JSON) or a user-facing ``reason``; neither,
+    with ``stopped``, when the caller's ``watch`` stopped the child (no verdict)."""
 
     info: dict[str, Any] | None
     reason: str | None
+    stopped: bool = False
 
 
 def probe_limits(
@@ -128,7 +138,7 @@ def _reason_for_exit(code: int, name: str, limits: ProbeLimits, stderr: str) -> 
 
 
 def _child_command() -> list[str]:
-    return [sys.executable, "-m", "service.probe_runner"]
+    return [sys.executable, "-m", "worker.probe_runner"]
 
 
 def _child_env() -> dict[str, str]:
@@ -136,7 +146,7 @@ def _child_env() -> dict[str, str]:
     password), with the child's thread and allocator limits."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("ICGD_")}
     env.update(_CHILD_ENV)
-    root = str(Path(__file__).resolve().parents[1])  # where the ``service`` package lives
+    root = str(Path(__file__).resolve().parents[1])  # where the ``worker`` package lives
     env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
     return env
 
@@ -149,16 +159,21 @@ def run_probe(
     values: bool,
     limits: ProbeLimits,
     files: Sequence[Mapping[str, Any]] | None = None,
+    watch: Callable[[], bool] | None = None,
+    watch_every_s: float = _WATCH_S,
 ) -> ProbeOutcome:
-    """Probe ``path`` as ``data`` (a ``DataConfig``) says and, with ``values``, scan every value,
-    in a bounded child; messages name the file ``name`` (as the user knows it), never the
-    server path. ``files`` (the dataset record's entries ``{name, path, role}``, ``path``
-    among them) are checked first in the child (``icgd_core.io.fileset.check_fileset``: the
-    reader opens no file but the dataset's data file and its header), and their paths are
-    replaced by their names in messages too. Blocks until the child ends or is killed."""
+    """Probe ``path`` as ``data`` (a ``DataConfig``, or its JSON) says and, with ``values``,
+    scan every value, in a bounded child; messages name the file ``name`` (as the user knows
+    it), never the server path. ``files`` (the dataset record's entries ``{name, path,
+    role}``, ``path`` among them) are checked first in the child
+    (``icgd_core.io.fileset.check_fileset``: the reader opens no file but the dataset's data
+    file and its header), and their paths are replaced by their names in messages too.
+    ``watch``, when given, is called every ``watch_every_s`` seconds while the child runs (to
+    renew a lease, to notice a stop): False kills the child, and the outcome is ``stopped``.
+    Blocks until the child ends or is killed."""
     request: dict[str, Any] = {
         "path": str(path),
-        "data": data.model_dump(mode="json"),
+        "data": dict(data) if isinstance(data, Mapping) else data.model_dump(mode="json"),
         "values": bool(values),
         "cpu_s": limits.cpu_s,
         "memory_bytes": limits.memory_bytes,
@@ -170,30 +185,64 @@ def run_probe(
             if e.get("path")
         ]
     names = path_names([{"path": str(path), "name": name}, *request.get("files", ())])
-    try:
-        done = subprocess.run(
-            _child_command(),
-            input=json.dumps(request).encode(),
-            capture_output=True,
-            timeout=limits.wall_s,
-            env=_child_env(),
-            check=False,
-        )
-    except subprocess.TimeoutExpired:  # run() has killed and reaped the child
+    ended = _run_child(json.dumps(request).encode(), limits.wall_s, watch, watch_every_s)
+    if ended is None:
         _log.warning("probe of %s: killed after %.0f s of wall-clock time", path, limits.wall_s)
         what = f"reading the file took more than {_seconds(limits.wall_s)}"
         return ProbeOutcome(None, _limit_reason(name, what))
-    stderr = done.stderr.decode(errors="replace")[-_STDERR_TAIL:]
-    answer = _answer(done.stdout)
-    if done.returncode != 0 or answer is None:
-        _log.warning("probe of %s: child exited with %s: %s", path, done.returncode, stderr)
-        return ProbeOutcome(None, _reason_for_exit(done.returncode, name, limits, stderr))
+    if isinstance(ended, _Stopped):
+        _log.info("probe of %s: stopped by its caller", path)
+        return ProbeOutcome(None, None, stopped=True)
+    returncode, stdout, stderr_bytes = ended
+    stderr = stderr_bytes.decode(errors="replace")[-_STDERR_TAIL:]
+    answer = _answer(stdout)
+    if returncode != 0 or answer is None:
+        _log.warning("probe of %s: child exited with %s: %s", path, returncode, stderr)
+        return ProbeOutcome(None, _reason_for_exit(returncode, name, limits, stderr))
     if answer.get("info") is not None:
         return ProbeOutcome(answer["info"], None)
     if answer.get("memory"):
         return ProbeOutcome(None, _memory_reason(name, limits))
     message = str(answer.get("reason") or "the file cannot be read")
     return ProbeOutcome(None, scrub_paths(message, names))
+
+
+class _Stopped:
+    """The caller's ``watch`` stopped the child."""
+
+
+def _run_child(
+    request: bytes, wall_s: float, watch: Callable[[], bool] | None, watch_every_s: float
+) -> tuple[int, bytes, bytes] | _Stopped | None:
+    """Run the child on ``request``: ``(returncode, stdout, stderr)``, ``_Stopped`` when
+    ``watch`` said to stop, None when it ran past ``wall_s`` (killed and reaped either way)."""
+    process = subprocess.Popen(
+        _child_command(),
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=_child_env(),
+    )
+    deadline = time.monotonic() + wall_s
+    pending: bytes | None = request
+    try:
+        while True:
+            left = deadline - time.monotonic()
+            step = left if watch is None else min(watch_every_s, left)
+            try:
+                stdout, stderr = process.communicate(pending, timeout=max(0.0, step))
+            except subprocess.TimeoutExpired:
+                pending = None  # communicate() keeps what it has not written yet
+                if time.monotonic() >= deadline:
+                    return None
+                if watch is not None and not watch():
+                    return _Stopped()
+                continue
+            return int(process.returncode), stdout, stderr
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
 
 
 def _answer(stdout: bytes) -> dict[str, Any] | None:
