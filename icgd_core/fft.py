@@ -2,6 +2,12 @@
 
 Orthonormal scaling keeps Parseval exact (``Σ|ψ|² = Σ|Ψ|²``), so a probe normalised in real space
 carries the same number of electrons as its diffraction pattern.
+
+:func:`fft2_inplace` is the engine's transform of small windows, called four times per scan
+position: ``scipy.fft``'s dispatch and argument checks cost about 5–10 µs a call there, as much
+as a third of a 64 × 64 transform. It calls the same pocketfft kernel that ``scipy.fft`` runs
+through its compiled binding directly, once an import-time check has shown that binding to give
+``scipy.fft.fft2``'s result in place; otherwise it goes through ``scipy.fft``.
 """
 
 import os
@@ -9,7 +15,35 @@ import os
 import numpy as np
 import scipy.fft
 
-__all__ = ["default_workers", "fft2", "fftfreq_grid", "ifft2"]
+__all__ = ["default_workers", "fft2", "fft2_inplace", "fftfreq_grid", "ifft2"]
+
+_ORTHO = 1
+"""pocketfft's normalisation code for ``norm="ortho"`` (both directions)."""
+
+_AXES = (-2, -1)
+
+
+def _checked_binding():
+    """pocketfft's ``c2c(a, axes, forward, inorm, out, nthreads)`` as ``scipy.fft`` calls it, if
+    this SciPy has it and it transforms in place exactly as ``scipy.fft.fft2`` does; else none."""
+    try:
+        from scipy.fft._pocketfft import pypocketfft
+
+        c2c = pypocketfft.c2c
+        data = (np.arange(24, dtype=np.complex64) * (1 - 2j)).reshape(2, 3, 4)
+        expected = scipy.fft.ifft2(scipy.fft.fft2(data, norm="ortho") * 1j, norm="ortho")
+        work = data.copy()
+        forward = c2c(work, _AXES, True, _ORTHO, work, 1)
+        work *= 1j
+        inverse = c2c(work, _AXES, False, _ORTHO, work, 1)
+        if forward is work and inverse is work and np.allclose(work, expected, atol=1e-4):
+            return c2c
+    except (ImportError, AttributeError, TypeError, ValueError, RuntimeError):
+        pass
+    return None
+
+
+_C2C = _checked_binding()
 
 
 def default_workers() -> int:
@@ -33,6 +67,18 @@ def ifft2(a: np.ndarray, *, workers: int = 1, out: np.ndarray | None = None) -> 
         return result
     out[...] = result
     return out
+
+
+def fft2_inplace(a: np.ndarray, *, forward: bool, workers: int = 1) -> None:
+    """Orthonormal 2D FFT (``forward``) or inverse of the last two axes of the complex array
+    ``a`` (any strides), written into ``a``: the engine's per-window transform."""
+    if _C2C is not None:
+        _C2C(a, _AXES, forward, _ORTHO, a, workers)
+        return
+    transform = scipy.fft.fft2 if forward else scipy.fft.ifft2
+    out = transform(a, norm="ortho", overwrite_x=True, workers=workers)
+    if out is not a and not np.may_share_memory(out, a):  # scipy made a new array: copy back
+        a[...] = out
 
 
 def fftfreq_grid(shape: tuple[int, int], spacing: float = 1.0) -> tuple[np.ndarray, np.ndarray]:

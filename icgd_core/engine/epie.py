@@ -20,19 +20,18 @@ pass, so un-shifting its update is a product with the conjugate ramp. With
 frequencies only and leaves the rest of ``Ψ`` as the model has it. Error:
 ``Σ(|Ψ| − √I)² / Σ I``, accumulated over the pass (each position against the estimates it met).
 Cost: four FFTs per position (exit wave there and back, shifted probe, probe update), three
-without probe update.
+without probe update; the kernels and what they save are in :mod:`._pass`.
 
 Positions are processed in batches whose windows (with the one-pixel halo of the GD object
 gradient) do not overlap (:mod:`.batches`), so a batch's object update equals the sequential
-one. The probe is updated once per batch.
+one. The probe is updated once per batch: a dense scan, whose windows all overlap, runs one
+position per batch, each position meeting the object and probe that every earlier one left.
 """
 
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.fft
-from numpy.lib.stride_tricks import sliding_window_view
 
 from icgd_core.config import (
     ConfigError,
@@ -45,11 +44,12 @@ from icgd_core.config import (
 )
 from icgd_core.fft import default_workers
 
+from ._pass import EpiePass
 from ._workspace import Workspace
 from .batches import make_batches, windows_disjoint
-from .gradient import gd_step, gradient_terms
+from .gradient import gd_step
 from .grid import HALO_PX, check_inside, windows
-from .noise import POISSON_FLOOR_FRACTION, modulus_factor
+from .noise import POISSON_FLOOR_FRACTION
 from .state import EngineState
 
 __all__ = ["EpiePlan", "IterationResult", "epie_iteration"]
@@ -72,7 +72,8 @@ def _plan_upsample(config: EngineConfig) -> int:
     if isinstance(config.upsample, Upsample):
         if config.upsample is Upsample.AUTO:
             return 1
-        raise ConfigError(f"engine.upsample: unknown choice {config.upsample!r}")
+        raise ConfigError(f"engine.upsample: unknown choice {config.upsample!r}",
+                          field="engine.upsample")
     return int(config.upsample)
 
 
@@ -83,7 +84,8 @@ def _resolve_noise_model(model: NoiseModel, counted: bool) -> NoiseModel:
     elif model in (NoiseModel.AMPLITUDE, NoiseModel.POISSON):
         return model
     else:
-        raise ConfigError(f"engine.noise_model: unknown model {model!r}")
+        raise ConfigError(f"engine.noise_model: unknown model {model!r}",
+                          field="engine.noise_model")
 
 
 @dataclass(frozen=True)
@@ -120,16 +122,19 @@ class EpiePlan:
         elif config.device is Device.GPU:
             raise ConfigError(
                 "engine.device: the GPU engine is not part of this build; set engine.device "
-                "to 'cpu'"
+                "to 'cpu'",
+                field="engine.device",
             )
         else:
-            raise ConfigError(f"engine.device: unknown device {config.device!r}")
+            raise ConfigError(f"engine.device: unknown device {config.device!r}",
+                              field="engine.device")
         if config.precision is Precision.SINGLE:
             self.complex_dtype, self.real_dtype = np.dtype(np.complex64), np.dtype(np.float32)
         elif config.precision is Precision.DOUBLE:
             self.complex_dtype, self.real_dtype = np.dtype(np.complex128), np.dtype(np.float64)
         else:
-            raise ConfigError(f"engine.precision: unknown precision {config.precision!r}")
+            raise ConfigError(f"engine.precision: unknown precision {config.precision!r}",
+                              field="engine.precision")
         patterns = np.asarray(patterns)
         if patterns.ndim != 3 or patterns.shape[1] != patterns.shape[2] or patterns.shape[0] < 1:
             raise ValueError(
@@ -238,25 +243,6 @@ class EpiePlan:
         return self._workspace
 
 
-def _fft_inplace(a: np.ndarray, *, forward: bool, workers: int) -> None:
-    """Orthonormal 2D FFT of the last two axes of ``a``, written into ``a``."""
-    transform = scipy.fft.fft2 if forward else scipy.fft.ifft2
-    out = transform(a, norm="ortho", overwrite_x=True, workers=workers)
-    if not np.may_share_memory(out, a):  # scipy did not reuse the buffer: copy back
-        a[...] = out
-
-
-def _ramps(fractions: np.ndarray, window_px: int, dtype) -> tuple[np.ndarray, np.ndarray]:
-    """1D Fourier ramps ``(N, K)`` per axis that move a window's content by ``+fractions`` px.
-
-    Their outer product is :func:`icgd_core.physics.shift_ramps`.
-    """
-    freq = np.fft.fftfreq(window_px)
-    phase = -2j * np.pi * fractions[:, :, None] * freq[None, None, :]
-    ramps = np.exp(phase).astype(dtype)
-    return np.ascontiguousarray(ramps[:, 0]), np.ascontiguousarray(ramps[:, 1])
-
-
 def _check_batches(batches: Sequence[np.ndarray], starts: np.ndarray, separation: int):
     order = np.concatenate([np.asarray(b, dtype=np.int64).ravel() for b in batches])
     n = starts.shape[0]
@@ -302,14 +288,10 @@ def epie_iteration(
         batches = make_batches(win.starts, separation, rng, max_batch=plan.max_batch)
     else:
         batches = _check_batches(batches, win.starts, separation)
-    work = _Pass(plan, state, win, max(b.size for b in batches),
-                 update_object=update_object, update_probe=update_probe,
-                 gd=position_step is not None)
-    for index in batches:
-        if index.size == 1:
-            work.single(int(index[0]))
-        else:
-            work.batch(index)
+    work = EpiePass(plan, state, win, max(b.size for b in batches),
+                    update_object=update_object, update_probe=update_probe,
+                    gd=position_step is not None)
+    work.run(batches)
     obj, probe, residual_sum, num, den = work.finish()
     new_state = EngineState(
         object=obj,
@@ -325,174 +307,3 @@ def epie_iteration(
         state=new_state, error=residual_sum / plan.total_intensity, shifts_A=shifts,
         gd_denominator=den if position_step is not None else None,
     )
-
-
-class _Pass:
-    """The working set of one pass: object copy, probe spectrum, ramps, buffers and views.
-
-    :meth:`single` handles a batch of one position (every batch of a dense scan) with
-    precomputed views and scalar step sizes; :meth:`batch` handles several at once with
-    gathers and scatters. Both do the same arithmetic (module docstring).
-    """
-
-    def __init__(self, plan: EpiePlan, state: EngineState, win, capacity: int, *,
-                 update_object: bool, update_probe: bool, gd: bool):
-        k = plan.window_px
-        kh = k + 2 * HALO_PX
-        cdt, rdt = plan.complex_dtype, plan.real_dtype
-        self.k = k
-        self.plan = plan
-        self.update_object = update_object
-        self.update_probe = update_probe
-        self.gd = gd
-        if update_object:
-            self.obj = np.array(state.object, dtype=cdt, order="C", copy=True)
-        else:
-            self.obj = np.asarray(state.object, dtype=cdt)
-        self.starts = win.starts
-        self.start_list = win.starts.tolist()
-        ramp_y, ramp_x = _ramps(win.fractions, k, cdt)
-        self.ramp_y = ramp_y[:, :, None]  # (N, K, 1): broadcasts along x
-        self.ramp_x = ramp_x  # (N, K)
-        self.unramp_y = np.conjugate(self.ramp_y)
-        self.unramp_x = np.conjugate(ramp_x)
-        self.probe_hat = np.array(state.probe, dtype=cdt, order="C", copy=True)
-        _fft_inplace(self.probe_hat, forward=True, workers=1)
-        self.probe_input = state.probe
-        self.tiny = float(np.finfo(rdt).tiny)
-        # The detector's pixels in the window (an upsampled model), as an index of its last two
-        # axes; none when the window is the detector.
-        index = plan.measured_index
-        self.measured = None if plan.upsample == 1 else (..., index[:, None], index[None, :])
-        # ePIE's object step α / max|P|², with the probe's peak at the start of the pass.
-        self.object_step = plan.alpha / max(float(np.max(np.abs(state.probe))) ** 2, self.tiny)
-        n = plan.n_positions
-        self.num = np.zeros((n, 2), rdt) if gd else None  # raw sums of 2g (see gradient.py)
-        self.den = np.zeros((n, 2), rdt) if gd else None
-        self.residual_sum = 0.0
-
-        ws = plan._workspace_for(capacity)
-        self.ws = ws
-        self.halo_windows = sliding_window_view(self.obj, (kh, kh))
-        self.object_windows = (
-            sliding_window_view(self.obj, (k, k), writeable=True) if update_object else None
-        )
-
-    def _fft(self, a: np.ndarray, forward: bool, size: int) -> None:
-        _fft_inplace(a, forward=forward, workers=self.plan.fft_workers(size))
-
-    def _modulus_step(self, wave, amplitude, modulus, residual, factor) -> None:
-        """``Ψ`` (``wave``) → ``Ψ f``, the Fourier-space correction; adds to the error sum.
-
-        ``modulus``, ``residual`` and ``amplitude`` are the detector's pixels; ``factor`` is
-        ``residual`` itself, or (upsampling) the window-sized factor, zero off the detector.
-        """
-        plan = self.plan
-        measured = self.measured
-        np.abs(wave if measured is None else wave[measured], out=modulus)
-        np.subtract(amplitude, modulus, out=residual)  # √I − |Ψ|
-        self.residual_sum += float(np.vdot(residual, residual))
-        modulus_factor(amplitude, modulus, residual, model=plan.noise_model,
-                       modulus_floor=plan.modulus_floor, intensity_floor=plan.intensity_floor)
-        if measured is not None:
-            factor[measured] = residual
-        wave *= factor
-
-    def single(self, i: int) -> None:
-        """One position: the arithmetic of :meth:`batch` on (K, K) views, steps as scalars."""
-        k = self.k
-        y, x = self.start_list[i]
-        ws = self.ws
-        halo1, patch = ws.halo1, ws.patch1
-        probe, wave, aux = ws.probe[0], ws.wave[0], ws.aux[0]
-        modulus, residual = ws.modulus[0], ws.residual[0]
-        np.copyto(halo1, self.obj[y - HALO_PX : y + k + HALO_PX, x - HALO_PX : x + k + HALO_PX])
-        np.multiply(self.probe_hat, self.ramp_y[i], out=probe)
-        probe *= self.ramp_x[i]
-        _fft_inplace(probe, forward=False, workers=1)  # P_s
-        np.multiply(probe, patch, out=wave)
-        _fft_inplace(wave, forward=True, workers=1)  # Ψ
-        self._modulus_step(wave, self.plan.amplitudes[i], modulus, residual, ws.factor[0])
-        _fft_inplace(wave, forward=False, workers=1)
-        chi = wave  # ψ' − ψ
-        if self.gd:
-            for ahead, behind, out in ws.differences1:
-                np.subtract(ahead, behind, out=out)
-            np.multiply(ws.difference1, probe, out=ws.gradient1)  # 2 g, both axes
-            rows = ws.gradient1_rows  # Re Σ conj(a) b = dot of the (re, im) float views
-            np.matmul(rows, chi.reshape(-1).view(rows.dtype), out=self.num[i])
-            den = self.den[i]
-            den[0] = np.dot(rows[0], rows[0])
-            den[1] = np.dot(rows[1], rows[1])
-        if not (self.update_probe or self.update_object):
-            return
-        # Both updates use the estimates from before this position. χ carries the object
-        # step; the probe step β / max|O_i|² (relative to it) rides on the un-shifting ramp.
-        chi *= self.object_step
-        if self.update_probe:
-            peak = max(float(np.abs(patch, out=ws.window_real[0]).max()) ** 2, self.tiny)
-            np.conjugate(patch, out=aux)
-            aux *= chi
-            _fft_inplace(aux, forward=True, workers=1)
-            aux *= self.unramp_y[i] * (self.plan.beta / peak / self.object_step)
-            aux *= self.unramp_x[i]
-            self.probe_hat += aux
-        if self.update_object:
-            np.conjugate(probe, out=probe)
-            probe *= chi
-            self.obj[y : y + k, x : x + k] += probe
-
-    def batch(self, index: np.ndarray) -> None:
-        """Several positions whose windows do not overlap, at once."""
-        size = index.size
-        plan = self.plan
-        sy, sx = self.starts[index, 0], self.starts[index, 1]
-        halo = self.halo_windows[sy - HALO_PX, sx - HALO_PX]  # a copy: the object before
-        patch = halo[:, HALO_PX:-HALO_PX, HALO_PX:-HALO_PX]
-        ws = self.ws
-        probe, wave, aux = ws.probe[:size], ws.wave[:size], ws.aux[:size]
-        modulus, residual = ws.modulus[:size], ws.residual[:size]
-        np.multiply(self.probe_hat, self.ramp_y[index], out=probe)
-        probe *= self.ramp_x[index][:, None, :]
-        self._fft(probe, False, size)  # P_s
-        np.multiply(probe, patch, out=wave)
-        self._fft(wave, True, size)  # Ψ
-        self._modulus_step(wave, plan.amplitudes[index], modulus, residual, ws.factor[:size])
-        self._fft(wave, False, size)
-        chi = wave  # ψ' − ψ
-        if self.gd:
-            num, den = gradient_terms(halo, probe, chi, ws.difference[:size],
-                                      ws.gradient[:size])
-            self.num[index] = 2 * num  # keep the raw sums of 2g, as single() does
-            self.den[index] = 4 * den
-        if not (self.update_probe or self.update_object):
-            return
-        chi *= self.object_step
-        if self.update_probe:
-            patch_modulus = np.abs(patch, out=ws.window_real[:size])
-            peak = patch_modulus.reshape(size, -1).max(axis=1).astype(np.float64) ** 2
-            step = plan.beta / np.maximum(peak, self.tiny) / self.object_step
-            np.conjugate(patch, out=aux)
-            aux *= chi
-            self._fft(aux, True, size)
-            aux *= self.unramp_y[index] * step.astype(plan.real_dtype)[:, None, None]
-            aux *= self.unramp_x[index][:, None, :]
-            self.probe_hat += aux.sum(axis=0)
-        if self.update_object:
-            np.conjugate(probe, out=probe)
-            probe *= chi
-            probe += patch
-            self.object_windows[sy, sx] = probe
-
-    def finish(self):
-        """(object, probe, Σ(|Ψ| − √I)², EQ5 numerators, denominators) of the pass."""
-        if self.update_probe:
-            _fft_inplace(self.probe_hat, forward=False, workers=1)
-            probe = self.probe_hat
-        else:
-            probe = self.probe_input
-        num = den = None
-        if self.gd:  # the sums were of 2g: rescale to g
-            num = self.num.astype(np.float64) * 0.5
-            den = self.den.astype(np.float64) * 0.25
-        return self.obj, probe, self.residual_sum, num, den

@@ -3,10 +3,14 @@
 Run: ``python tests/benchmarks/bench_core.py [--repeats R]``. For each case (a 32×32 scan with
 64² windows, a 64×64 scan with 128² windows, both at the 0.3 Å step and 1.8975 mrad detector
 pixel of the bundled MoS2 data) it prints the seconds per iteration (ePIE object + probe update
-+ GD position update), the floor (two FFTs per position with the same library, thread count and
-batch shapes, timed in the same run), their ratio and the peak RSS. The last line is
-``ratio_to_fft_floor=<worst ratio>``. ``--upsample U`` runs the same detector data on the
-``engine.upsample = U`` model (windows of ``U`` × the detector, floor of the same windows).
++ GD position update), the floor (two FFTs per position with the same library, thread count,
+batch shapes and entry point as the engine, :func:`icgd_core.fft.fft2_inplace`, timed in the
+same run), their ratio and the peak RSS; beside it the floor through ``scipy.fft.fft2`` (whose
+per-call dispatch the engine skips) and the ratio to that. The engine needs four FFTs per
+position with the probe update (:mod:`icgd_core.engine._pass`), so 2 is the least ratio a
+single thread can reach. The last lines are ``ratio_to_fft_floor=<worst ratio>`` and
+``ratio_to_scipy_fft_floor=<worst ratio>``. ``--upsample U`` runs the same detector data on
+the ``engine.upsample = U`` model (windows of ``U`` × the detector, floor of the same windows).
 """
 
 import argparse
@@ -28,6 +32,7 @@ from icgd_core.engine import (
     object_grid,
     windows,
 )
+from icgd_core.fft import fft2_inplace
 from icgd_core.physics import (
     Aberrations,
     detector_pixel_invA,
@@ -95,20 +100,27 @@ def _time_iteration(plan, state, seed: int) -> tuple[float, float]:
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
-def _time_floor(plan, state, seed: int) -> tuple[float, float]:
+def _time_floor(plan, state, seed: int, *, entry: str) -> tuple[float, float]:
     """(wall, CPU) seconds of two in-place orthonormal FFTs per position, batched as the
-    engine batches them."""
+    engine batches them, through the engine's entry point (``engine``) or ``scipy.fft``."""
     k = plan.window_px
     starts = windows(state.positions_A, state.object_origin_A, state.pixel_size_A, k).starts
     batches = make_batches(starts, k + HALO_PX, np.random.default_rng(seed),
                            max_batch=plan.max_batch)
     buffer = (np.ones((max(b.size for b in batches), k, k)) * (1 + 1j)).astype(plan.complex_dtype)
+    views = [buffer[0] if b.size == 1 else buffer[: b.size] for b in batches]
+    workers = [plan.fft_workers(b.size) for b in batches]
     wall, cpu = time.perf_counter(), time.process_time()
-    for b in batches:
-        view = buffer[: b.size]
-        workers = plan.fft_workers(b.size)
-        scipy.fft.fft2(view, norm="ortho", overwrite_x=True, workers=workers)
-        scipy.fft.ifft2(view, norm="ortho", overwrite_x=True, workers=workers)
+    if entry == "engine":
+        for view, w in zip(views, workers, strict=True):
+            fft2_inplace(view, forward=True, workers=w)
+            fft2_inplace(view, forward=False, workers=w)
+    elif entry == "scipy":
+        for view, w in zip(views, workers, strict=True):
+            scipy.fft.fft2(view, norm="ortho", overwrite_x=True, workers=w)
+            scipy.fft.ifft2(view, norm="ortho", overwrite_x=True, workers=w)
+    else:
+        raise ValueError(f"entry: unknown FFT entry point {entry!r}")
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
@@ -117,7 +129,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timed iterations per case")
     parser.add_argument("--upsample", type=int, default=1, help="engine.upsample")
     args = parser.parse_args()
-    worst = 0.0
+    worst = worst_scipy = 0.0
     for name, scan, k in CASES:
         patterns, state = _dataset(scan, k, np.random.default_rng(0))
         n = patterns.shape[0]
@@ -125,26 +137,31 @@ def main() -> None:
         state = _upsampled(state, args.upsample)
         del patterns
         _time_iteration(plan, state, 0)  # warm-up: buffers, FFT plans
-        _time_floor(plan, state, 0)
-        iteration, floor = [], []
-        for r in range(args.repeats):  # interleaved, so both see the same machine load
+        _time_floor(plan, state, 0, entry="engine")
+        _time_floor(plan, state, 0, entry="scipy")
+        iteration, floor, floor_scipy = [], [], []
+        for r in range(args.repeats):  # interleaved, so all see the same machine load
             iteration.append(_time_iteration(plan, state, r))
-            floor.append(_time_floor(plan, state, r))
+            floor.append(_time_floor(plan, state, r, entry="engine"))
+            floor_scipy.append(_time_floor(plan, state, r, entry="scipy"))
         t_it, cpu_it = (statistics.median(t) for t in zip(*iteration, strict=True))
         t_floor, cpu_floor = (statistics.median(t) for t in zip(*floor, strict=True))
-        ratio = t_it / t_floor
-        worst = max(worst, ratio)
+        t_scipy = statistics.median(t for t, _ in floor_scipy)
+        ratio, ratio_scipy = t_it / t_floor, t_it / t_scipy
+        worst, worst_scipy = max(worst, ratio), max(worst_scipy, ratio_scipy)
         print(
             f"{name} (upsample {args.upsample}, windows {plan.window_px}^2): {n} positions, "
             f"{t_it:.3f} s/iteration ({t_it / n * 1e6:.1f} µs/position), "
             f"FFT floor {t_floor:.3f} s ({t_floor / n * 1e6:.1f} µs/position), ratio {ratio:.2f}; "
             f"CPU time {cpu_it:.3f} s vs {cpu_floor:.3f} s, ratio {cpu_it / cpu_floor:.2f}; "
             f"the engine runs 4 FFTs per position, so {ratio / 2:.2f} × its own FFT time; "
+            f"scipy.fft floor {t_scipy:.3f} s, ratio {ratio_scipy:.2f}; "
             f"FFT workers {plan.workers}"
         )
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak RSS {peak_mib:.0f} MiB (the 4096 × 128² float32 patterns alone are 256 MiB)")
     print(f"ratio_to_fft_floor={worst:.2f}")
+    print(f"ratio_to_scipy_fft_floor={worst_scipy:.2f}")
 
 
 if __name__ == "__main__":
