@@ -146,7 +146,9 @@ def estimate_job_memory(
     per_window = complex_item * (halo * halo + 3 * window * window + 4 * window * halo)
     upsampled = 2 * window * window if upsample > 1 else 0  # window-sized factor, real buffer
     per_window += real_item * (2 * detector * detector + upsampled)
-    engine = PROBE_COPIES * window * window * complex_item + capacity * per_window
+    # One position's contiguous patch and 2D ramp (engine._workspace): two windows more.
+    single = 2 * window * window * complex_item
+    engine = PROBE_COPIES * window * window * complex_item + capacity * per_window + single
 
     return MemoryEstimate(
         patterns=int(patterns),
