@@ -13,18 +13,19 @@ to its empirical-Bayes estimate), refine object and probe for ``final`` iteratio
 ``gd`` (stages 2–3 plain GD, no restore) and ``none`` (positions fixed) run the same schedule
 for comparison.
 
-The workflow reports through one callback and never prints; all state lives in a
-:class:`~icgd_core.checkpoint.Checkpoint`, so a run can stop and resume anywhere.
+The stages are data (:mod:`icgd_core.workflow_stages`: what each does on entry, which position
+update it applies). The workflow reports through one callback and never prints; all state lives
+in a :class:`~icgd_core.checkpoint.Checkpoint` (engine state, run log, stage-B snapshot), so a
+run can stop and resume anywhere.
 """
 
 import dataclasses
 import time
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 
-from icgd_core.checkpoint import Checkpoint
+from icgd_core.checkpoint import Checkpoint, StageBSnapshot
 from icgd_core.config import (
     LowFrequencySource,
     Mode,
@@ -33,6 +34,7 @@ from icgd_core.config import (
     Stage2Remainder,
 )
 from icgd_core.constraints import (
+    AffineComponent,
     affine_component,
     affine_field,
     bragg_cutoff_invA,
@@ -45,26 +47,35 @@ from icgd_core.constraints import (
     lpf_component,
 )
 from icgd_core.engine import (
+    EngineState,
     EpiePlan,
     UpsampleDecision,
     ensure_margin,
     epie_iteration,
 )
 from icgd_core.io import Dataset
+from icgd_core.workflow_stages import (
+    EntryAction,
+    PositionPolicy,
+    StageSpan,
+    span_at,
+    stage_plan,
+    stage_table,
+    total_iterations,
+)
 from icgd_core.workflow_start import (
     check_counts,
     decide_upsample,
     initial_checkpoint,
     probe_hold_reason,
     rms_A,
-    stage_plan,
-    total_iterations,
     transpose_patterns,
 )
 from icgd_core.workflow_types import (
     ProgressReport,
     ReconstructionResult,
     ReconstructionStopped,
+    RunLog,
     Stage,
 )
 
@@ -81,13 +92,6 @@ __all__ = [
 _MARGIN_PX = 2  # object pixels kept free beyond every window, so moving positions stay inside
 
 
-def _stage_at(plan, iteration: int) -> tuple[Stage, int, int]:
-    for stage, first, end in plan:
-        if first <= iteration < end:
-            return stage, first, end
-    raise ValueError(f"iteration {iteration} is outside the schedule")
-
-
 class _Run:
     """Mutable state of one run between checkpoints (private to :func:`reconstruct`)."""
 
@@ -97,18 +101,14 @@ class _Run:
         self.upsample = upsample
         self.plan = plan
         self.scan_shape = scan_shape
-        self.checkpoint = checkpoint
-        self.state = plan.state_from(checkpoint)
+        self.checkpoint = checkpoint  # the start: what stage 0 fixed stays there
+        self.state: EngineState = checkpoint.state
         self.rng = np.random.default_rng()
         self.rng.bit_generator.state = checkpoint.rng_state
         self.iteration = checkpoint.next_iteration
-        self.error = list(checkpoint.error)
-        self.update_rms = list(checkpoint.position_update_rms_A)
-        self.shifts = {k: np.array(v) for k, v in checkpoint.shifts.items()}
-        self.history = dict(checkpoint.positions_history)
-        self.saved_b = checkpoint.saved_b
-        self.k_cut = checkpoint.k_cut_invA
-        self.timings = dict(checkpoint.timings_s)
+        self.log: RunLog = checkpoint.log
+        self.stage_b: StageBSnapshot | None = checkpoint.stage_b
+        self.k_cut: float | None = checkpoint.k_cut_invA
         self.probe_hold = probe_hold_reason(config)
 
     # -- the stages' position updates -------------------------------------------------------
@@ -120,7 +120,7 @@ class _Run:
 
     def _classes(
         self, field_A: np.ndarray, positions_A: np.ndarray, pieces: int, affine_weight: float
-    ) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    ) -> tuple[AffineComponent | None, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The enabled constraint classes of a shift field ``(N, 2)``, each fitted to what the
         classes before it left: the affine fit (at ``affine_weight``; none when disabled) and
         the unweighted affine, line and LPF components, then what none of them explains."""
@@ -168,6 +168,8 @@ class _Run:
         s = self.config.schedule
         reference = self.checkpoint.positions_calibrated_A
         deviation = self._unclaimed(target_A - reference, reference, self._pieces(s.B - s.A - 1))
+        if probe.gd_denominator is None:
+            raise ValueError("the engine returned no GD denominator for a position step")
         bound = cramer_rao_A2(probe.gd_denominator, float(self.state.pixel_size_A))
         weight = jitter_weights(jitter_prior(deviation, bound), bound)
         return -(1.0 - weight) * deviation
@@ -198,10 +200,9 @@ class _Run:
                 positions, deformation, self.scan_shape,
             )
             self.state = dataclasses.replace(self.state, object=deformed)
-        self.shifts["affine"] += d_aff
-        self.shifts["line"] += d_line
-        self.shifts["lpf"] += d_lpf
-        self.shifts["unconstrained"] += d_rest
+        self.log = self.log.plus_shifts(
+            {"affine": d_aff, "line": d_line, "lpf": d_lpf, "unconstrained": d_rest}
+        )
         return d_aff + d_line + d_lpf + d_rest
 
     def _k_cut(self) -> float:
@@ -215,36 +216,39 @@ class _Run:
                         self.state.object, self.state.pixel_size_A, self.config.lpf.fraction
                     ).k_cut_invA
                 )
-        return self.k_cut
+        k_cut: float = self.k_cut
+        return k_cut
 
     def _end_of_stage3(self) -> np.ndarray:
         """At C (``icgd``): HPF on the stage-3 shifts, then restart from the state saved at B."""
-        saved = self.saved_b
-        accumulated = self.state.positions_A - saved["positions_A"]
+        saved = self.stage_b
+        if saved is None:
+            raise ValueError("stage 4 restarts from the stage-B snapshot, and there is none")
+        accumulated = self.state.positions_A - saved.positions_A
         step_A, k_cut = self.config.experiment.scan_step_A, self._k_cut()
         d_hpf = hpf_component(
             accumulated, self.scan_shape, step_A, k_cut, self.config.hpf.threshold
         )
-        self.shifts["hpf"] = d_hpf
+        self.log = self.log.with_shifts({"hpf": d_hpf})
         source = self.config.hpf.low_frequencies
         if source is LowFrequencySource.STAGE3:
             d_low = lpf_component(accumulated, self.scan_shape, step_A, k_cut)
-            self.shifts["lpf"] += d_low
+            self.log = self.log.plus_shifts({"lpf": d_low})
             d_hpf = d_hpf + d_low
         elif source is not LowFrequencySource.STAGE2:
             raise ValueError(f"unknown hpf.low_frequencies {source!r}")
-        target = saved["positions_A"] + d_hpf
+        target = saved.positions_A + d_hpf
         if self._noise_aware():
             shrinkage = self._jitter_shrinkage(target)
-            self.shifts["unconstrained"] += shrinkage
+            self.log = self.log.plus_shifts({"unconstrained": shrinkage})
             target = target + shrinkage
         before = self.state.positions_A
         self.state = ensure_margin(
             dataclasses.replace(
                 self.state,
-                object=saved["object"].copy(),
-                probe=saved["probe"].copy(),
-                object_origin_A=saved["object_origin_A"],
+                object=saved.object.copy(),
+                probe=saved.probe.copy(),
+                object_origin_A=saved.object_origin_A,
                 positions_A=target,
             ),
             _MARGIN_PX,
@@ -252,25 +256,50 @@ class _Run:
         return self.state.positions_A - before
 
     # -- one iteration ----------------------------------------------------------------------
-    def step(self, stage: Stage, first: int) -> float:
+    def _enter(self, span: StageSpan) -> np.ndarray:
+        """The stage's entry action (on its first iteration only); the position change it
+        made, ``(N, 2)`` Å."""
+        action = span.on_entry if self.iteration == span.first else EntryAction.NONE
+        if action is EntryAction.NONE:
+            return np.zeros_like(self.state.positions_A)
+        if action is EntryAction.TAKE_STAGE_B:
+            self.stage_b = StageBSnapshot.of(self.state)
+            return np.zeros_like(self.state.positions_A)
+        if action is EntryAction.RESTART_FROM_B:
+            return self._end_of_stage3()
+        raise ValueError(f"unknown entry action {action!r}")
+
+    def _position_update(self, span: StageSpan, d: np.ndarray | None) -> np.ndarray:
+        """The position update of ``span``'s policy from this iteration's GD shifts ``d``."""
+        policy = span.positions
+        if policy is PositionPolicy.FIXED:
+            return np.zeros_like(self.state.positions_A)
+        if d is None:
+            raise ValueError("the engine returned no GD shifts for a stage that moves positions")
+        if policy is PositionPolicy.CONSTRAINED:
+            update = self._constrained_update(d, self.iteration - span.first)
+        elif policy is PositionPolicy.PLAIN_FOR_HPF:
+            update = d  # undone at C but for its HPF (and low-frequency) part
+        elif policy is PositionPolicy.PLAIN:
+            update = d
+            self.log = self.log.plus_shifts({"unconstrained": d})
+        else:
+            raise ValueError(f"unknown position policy {policy!r}")
+        self.state = ensure_margin(
+            dataclasses.replace(self.state, positions_A=self.state.positions_A + update),
+            _MARGIN_PX,
+        )
+        return update
+
+    def step(self, span: StageSpan) -> float:
+        """One iteration of ``span``'s stage; the RMS of its position update, Å."""
         cfg = self.config
-        mode = cfg.mode
-        stage_iteration = self.iteration - first
-        if stage is Stage.STAGE3 and stage_iteration == 0 and mode is Mode.ICGD:
-            self.saved_b = {
-                "object": self.state.object.copy(),
-                "probe": self.state.probe.copy(),
-                "positions_A": self.state.positions_A.copy(),
-                "object_origin_A": np.array(self.state.object_origin_A),
-            }
-        restart_update = np.zeros_like(self.state.positions_A)
-        if stage is Stage.STAGE4 and stage_iteration == 0 and self.saved_b is not None:
-            restart_update = self._end_of_stage3()
-        moves = stage in (Stage.STAGE2, Stage.STAGE3) and mode is not Mode.NONE
+        restart_update = self._enter(span)
+        moves = span.positions is not PositionPolicy.FIXED
         update_probe = (
             cfg.engine.beta > 0
             and self.iteration >= cfg.engine.probe_update_start
-            and not (stage is Stage.STAGE2 and self.probe_hold is not None)
+            and not (span.holds_probe and self.probe_hold is not None)
         )
         result = epie_iteration(
             self.plan,
@@ -281,68 +310,45 @@ class _Run:
             position_step=cfg.positions if moves else None,
         )
         self.state = result.state
-        update = np.zeros_like(self.state.positions_A)
-        if moves:
-            d = result.shifts_A
-            if stage is Stage.STAGE2 and mode is Mode.ICGD:
-                update = self._constrained_update(d, stage_iteration)
-            elif mode is Mode.ICGD:
-                update = d  # stage 3: undone at C but for its HPF (and low-frequency) part
-            elif mode is Mode.GD:
-                update = d
-                self.shifts["unconstrained"] += d
-            else:
-                raise ValueError(f"unknown mode {mode!r}")
-            self.state = ensure_margin(
-                dataclasses.replace(self.state, positions_A=self.state.positions_A + update),
-                _MARGIN_PX,
-            )
-        update = update + restart_update
-        self.error.append(float(result.error))
-        self.update_rms.append(rms_A(update))
+        update = self._position_update(span, result.shifts_A) + restart_update
+        self.log = self.log.recorded(float(result.error), rms_A(update))
         self.iteration += 1
-        return self.update_rms[-1]
+        return self.log.position_update_rms_A[-1]
 
     # -- snapshots ----------------------------------------------------------------------------
     def snapshot(self) -> Checkpoint:
+        """The run as a checkpoint before its next iteration (the engine's arrays copied)."""
+        s = self.state
         return dataclasses.replace(
             self.checkpoint,
             next_iteration=self.iteration,
-            object=self.state.object.copy(),
-            probe=self.state.probe.copy(),
-            positions_A=self.state.positions_A.copy(),
-            object_origin_A=np.asarray(self.state.object_origin_A, dtype=np.float64),
-            rng_state=self.rng.bit_generator.state,
-            error=tuple(self.error),
-            position_update_rms_A=tuple(self.update_rms),
+            state=dataclasses.replace(
+                s, object=s.object.copy(), probe=s.probe.copy(), positions_A=s.positions_A.copy()
+            ),
+            rng_state=dict(self.rng.bit_generator.state),
             k_cut_invA=self.k_cut,
-            saved_b=self.saved_b,
-            shifts={k: v.copy() for k, v in self.shifts.items()},
-            positions_history=dict(self.history),
-            timings_s=dict(self.timings),
+            log=self.log,
+            stage_b=self.stage_b,
         )
 
     def result(self, completed: bool, stage: str) -> ReconstructionResult:
-        c = self.checkpoint
+        """The run's result so far; ``stage``: the stage it is in or ended in."""
+        c, s = self.checkpoint, self.state
         return ReconstructionResult(
-            object=self.state.object.copy(),
-            probe=self.state.probe.copy(),
-            object_origin_A=np.asarray(self.state.object_origin_A, dtype=np.float64),
-            pixel_size_A=float(self.state.pixel_size_A),
+            object=s.object.copy(),
+            probe=s.probe.copy(),
+            object_origin_A=np.asarray(s.object_origin_A, dtype=np.float64),
+            pixel_size_A=float(s.pixel_size_A),
             positions_nominal_A=c.positions_nominal_A,
             positions_calibrated_A=c.positions_calibrated_A,
-            positions_final_A=self.state.positions_A.copy(),
-            positions_history=dict(self.history),
-            shifts={k: v.copy() for k, v in self.shifts.items()},
-            error=tuple(self.error),
-            position_update_rms_A=tuple(self.update_rms),
+            positions_final_A=s.positions_A.copy(),
+            log=self.log,
             calibration=c.calibration,
             k_cut_invA=self.k_cut,
             config_json=self.config.model_dump_json(),
             completed=completed,
             stage=stage,
             iteration=self.iteration,
-            timings_s=dict(self.timings),
             upsample=self.upsample.as_dict(),
         )
 
@@ -392,40 +398,39 @@ def reconstruct(
         if checkpoint.patterns_transposed:
             patterns = transpose_patterns(patterns, owned=owned)
         window = patterns.shape[-1] * decision.factor
-        if np.shape(checkpoint.probe) != (window, window):
+        if np.shape(checkpoint.state.probe) != (window, window):
             raise ValueError(
-                f"the checkpoint's {np.shape(checkpoint.probe)} probe does not match the "
+                f"the checkpoint's {np.shape(checkpoint.state.probe)} probe does not match the "
                 f"{window}-px window of engine.upsample = {decision.factor} on these patterns"
             )
     plan = EpiePlan(patterns, resolved.engine, overwrite=owned)
     del patterns  # owned: they are the plan's amplitudes now
     check_counts(plan.mean_intensity, config, plan.noise_model)
-    run = _Run(checkpoint, config, plan, tuple(dataset.scan_shape), decision)
-    stages = stage_plan(config)
+    ny, nx = dataset.scan_shape
+    run = _Run(checkpoint, config, plan, (int(ny), int(nx)), decision)
+    table = stage_table(config)
     total = total_iterations(config)
     stage_name = Stage.STAGE1.value
     try:
         while run.iteration < total:
-            stage, first, end = _stage_at(stages, run.iteration)
-            stage_name = stage.value
+            span = span_at(table, run.iteration)
+            stage_name = span.stage.value
             started = time.perf_counter()
-            update_rms = run.step(stage, first)
-            run.timings[stage.value] = run.timings.get(stage.value, 0.0) + (
-                time.perf_counter() - started
-            )
-            if run.iteration == end:
-                run.history[stage.value] = run.state.positions_A.copy()
-            if stage is Stage.STAGE2 and run.iteration == first + 1 and run.probe_hold:
+            update_rms = run.step(span)
+            run.log = run.log.timed(stage_name, time.perf_counter() - started)
+            if run.iteration == span.end:
+                run.log = run.log.reached(stage_name, run.state.positions_A.copy())
+            if span.holds_probe and run.iteration == span.first + 1 and run.probe_hold:
                 message = run.probe_hold if message is None else f"{message}; {run.probe_hold}"
             if callback is not None:
                 callback(
                     ProgressReport(
-                        stage=stage,
-                        stage_iteration=run.iteration - first,
-                        stage_iterations_total=end - first,
+                        stage=span.stage,
+                        stage_iteration=run.iteration - span.first,
+                        stage_iterations_total=span.end - span.first,
                         iteration=run.iteration - 1,
                         iterations_total=total,
-                        error=run.error[-1],
+                        error=run.log.error[-1],
                         position_update_rms_A=update_rms,
                         message=message,
                     )

@@ -1,8 +1,9 @@
-"""Before the first iteration (stage 0 of :mod:`icgd_core.workflow`): the stage plan, the
+"""Before the first iteration (stage 0 of :mod:`icgd_core.workflow`): the
 ``engine.upsample`` decision, the dose premise, the geometric calibration and the initial state.
 """
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -25,7 +26,8 @@ from icgd_core.config import (
 from icgd_core.engine import UpsampleDecision, choose_upsample, initial_state
 from icgd_core.io import Dataset
 from icgd_core.physics import wavelength_A
-from icgd_core.workflow_types import ProgressReport, Stage
+from icgd_core.workflow_stages import total_iterations
+from icgd_core.workflow_types import ProgressReport, RunLog, Stage
 
 __all__ = [
     "SHIFT_CLASSES",
@@ -34,8 +36,6 @@ __all__ = [
     "initial_checkpoint",
     "probe_hold_reason",
     "rms_A",
-    "stage_plan",
-    "total_iterations",
     "transpose_patterns",
 ]
 
@@ -72,23 +72,6 @@ def probe_hold_reason(config: ReconstructionConfig) -> str | None:
     raise ValueError(f"unknown affine.probe {choice!r}")
 
 
-def stage_plan(config: ReconstructionConfig) -> tuple[tuple[Stage, int, int], ...]:
-    """The iterative stages as ``(stage, first, end)`` global iteration ranges, empty ones out.
-
-    In ``icgd`` mode with the HPF constraint disabled, stage 3 has nothing to feed and is
-    skipped: stage 4 follows B directly.
-    """
-    s = config.schedule
-    c = s.B if (config.mode is Mode.ICGD and not config.hpf.enabled) else s.C
-    ranges = (
-        (Stage.STAGE1, 0, s.A),
-        (Stage.STAGE2, s.A, s.B),
-        (Stage.STAGE3, s.B, c),
-        (Stage.STAGE4, c, c + s.final),
-    )
-    return tuple(r for r in ranges if r[2] > r[1])
-
-
 def rms_A(update_A: np.ndarray) -> float:
     """RMS length of a ``(N, 2)`` update, Å."""
     return float(np.sqrt(np.mean(np.sum(update_A**2, axis=1)))) if update_A.size else 0.0
@@ -123,7 +106,10 @@ def transpose_patterns(patterns: np.ndarray, *, owned: bool) -> np.ndarray:
 
 
 def initial_checkpoint(
-    dataset: Dataset, config: ReconstructionConfig, callback, patterns: np.ndarray,
+    dataset: Dataset,
+    config: ReconstructionConfig,
+    callback: Callable[[ProgressReport], None] | None,
+    patterns: np.ndarray,
     message: str | None = None, *, config_json: str, owned: bool = False,
 ) -> tuple[Checkpoint, np.ndarray]:
     """Stage 0 and the initial engine state, as a checkpoint at iteration 0 (and the patterns
@@ -174,33 +160,29 @@ def initial_checkpoint(
                     message=message,
                 )
             )
+    factor = config.engine.upsample
+    if not isinstance(factor, int):
+        raise ValueError(f"engine.upsample: resolve {factor!r} first (decide_upsample)")
     state = initial_state(
         patterns, calibrated, geometry.pixel_size_A, config.experiment, config.data,
-        upsample=config.engine.upsample,
+        upsample=factor,
     )
     rng = np.random.default_rng(config.seed)
     checkpoint = Checkpoint(
         config_json=config_json,
         next_iteration=0,
-        object=state.object,
-        probe=state.probe,
-        positions_A=state.positions_A,
-        object_origin_A=np.asarray(state.object_origin_A, dtype=np.float64),
-        pixel_size_A=float(state.pixel_size_A),
+        state=state,
         positions_nominal_A=nominal,
         positions_calibrated_A=calibrated,
         patterns_transposed=transposed,
-        rng_state=rng.bit_generator.state,
+        rng_state=dict(rng.bit_generator.state),
         calibration=calibration,
-        shifts={name: np.zeros_like(nominal) for name in SHIFT_CLASSES},
-        timings_s={"calibration": time.perf_counter() - started},
+        log=RunLog(
+            shifts={name: np.zeros_like(nominal) for name in SHIFT_CLASSES},
+            timings_s={"calibration": time.perf_counter() - started},
+        ),
     )
     return checkpoint, patterns
-
-
-def total_iterations(config: ReconstructionConfig) -> int:
-    """Iterations of the whole schedule."""
-    return stage_plan(config)[-1][2] if stage_plan(config) else 0
 
 
 def check_counts(mean_counts: float, config: ReconstructionConfig, model: NoiseModel) -> None:

@@ -1,12 +1,14 @@
-"""Records exchanged by the workflow: stages, progress reports, results, the stop signal."""
+"""Records exchanged by the workflow: stages, progress reports, the run log, results, the stop
+signal."""
 
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import Any
 
 import numpy as np
 
-__all__ = ["ProgressReport", "ReconstructionResult", "ReconstructionStopped", "Stage"]
+__all__ = ["ProgressReport", "ReconstructionResult", "ReconstructionStopped", "RunLog", "Stage"]
 
 
 class Stage(StrEnum):
@@ -18,8 +20,8 @@ class Stage(StrEnum):
     STAGE3 = "stage3"
     STAGE4 = "stage4"
 
-    @property
-    def title(self) -> str:
+    @property  # shadows str.title on purpose: the public name of a stage's display title
+    def title(self) -> str:  # type: ignore[override]
         """A human-readable name for progress displays."""
         return _TITLES[self]
 
@@ -67,8 +69,63 @@ class ProgressReport:
 
 
 @dataclass(frozen=True)
+class RunLog:
+    """What a run has recorded so far, shared by checkpoints and results.
+
+    ``error`` (Σ(|Ψ|−√I)²/ΣI) and ``position_update_rms_A`` (Å): one entry per iteration done;
+    ``shifts``: the accumulated ``(N, 2)`` shifts of each constraint class, Å;
+    ``positions_history``: the positions at the end of each stage done, Å; ``timings_s``:
+    seconds spent per stage.
+    Immutable (each method returns a new log and builds new arrays), so a checkpoint holds the
+    run's log as it is, without a copy.
+    """
+
+    error: tuple[float, ...] = ()
+    position_update_rms_A: tuple[float, ...] = ()
+    shifts: dict[str, np.ndarray] = field(default_factory=dict)
+    positions_history: dict[str, np.ndarray] = field(default_factory=dict)
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    def recorded(self, error: float, update_rms_A: float) -> "RunLog":
+        """The log with one more iteration's error and position update RMS (Å)."""
+        return replace(
+            self,
+            error=(*self.error, error),
+            position_update_rms_A=(*self.position_update_rms_A, update_rms_A),
+        )
+
+    def plus_shifts(self, parts: Mapping[str, np.ndarray]) -> "RunLog":
+        """The log with ``parts`` (class name → ``(N, 2)`` Å) added to their classes' shifts."""
+        unknown = set(parts) - set(self.shifts)
+        if unknown:
+            raise KeyError(f"no shift class {sorted(unknown)} in this log")
+        return replace(self, shifts={
+            name: total + parts[name] if name in parts else total
+            for name, total in self.shifts.items()
+        })
+
+    def with_shifts(self, parts: Mapping[str, np.ndarray]) -> "RunLog":
+        """The log with the shifts of the classes in ``parts`` set to them (Å)."""
+        return replace(self, shifts={**self.shifts, **parts})
+
+    def reached(self, stage: str, positions_A: np.ndarray) -> "RunLog":
+        """The log with the positions (Å) at the end of ``stage``."""
+        return replace(self, positions_history={**self.positions_history, stage: positions_A})
+
+    def timed(self, stage: str, seconds: float) -> "RunLog":
+        """The log with ``seconds`` more spent in ``stage``."""
+        return replace(
+            self, timings_s={**self.timings_s, stage: self.timings_s.get(stage, 0.0) + seconds}
+        )
+
+
+@dataclass(frozen=True)
 class ReconstructionResult:
-    """Everything a run produces; arrays follow :mod:`icgd_core.conventions`."""
+    """Everything a run produces; arrays follow :mod:`icgd_core.conventions`.
+
+    The run's metrics, shifts, position history and timings are its :class:`RunLog` (``log``),
+    also readable under their own names.
+    """
 
     object: np.ndarray
     probe: np.ndarray
@@ -77,20 +134,41 @@ class ReconstructionResult:
     positions_nominal_A: np.ndarray
     positions_calibrated_A: np.ndarray
     positions_final_A: np.ndarray
-    positions_history: dict[str, np.ndarray]
-    shifts: dict[str, np.ndarray]
-    error: tuple[float, ...]
-    position_update_rms_A: tuple[float, ...]
+    log: RunLog
     calibration: dict[str, Any] | None
     k_cut_invA: float | None
     config_json: str
     completed: bool
     stage: str
     iteration: int
-    timings_s: dict[str, float] = field(default_factory=dict)
     upsample: dict[str, Any] | None = None
     """The ``engine.upsample`` factor run and its evidence
     (:meth:`icgd_core.engine.UpsampleDecision.as_dict`)."""
+
+    @property
+    def error(self) -> tuple[float, ...]:
+        """The error per iteration (:attr:`RunLog.error`)."""
+        return self.log.error
+
+    @property
+    def position_update_rms_A(self) -> tuple[float, ...]:
+        """The position update's RMS per iteration, Å."""
+        return self.log.position_update_rms_A
+
+    @property
+    def shifts(self) -> dict[str, np.ndarray]:
+        """The accumulated shifts per constraint class, ``(N, 2)`` Å."""
+        return self.log.shifts
+
+    @property
+    def positions_history(self) -> dict[str, np.ndarray]:
+        """The positions at the end of each stage, ``(N, 2)`` Å."""
+        return self.log.positions_history
+
+    @property
+    def timings_s(self) -> dict[str, float]:
+        """Seconds spent per stage."""
+        return self.log.timings_s
 
 
 class ReconstructionStopped(Exception):

@@ -255,7 +255,7 @@ def submit(client: httpx.Client, dataset_id: str, **config_changes: Any) -> dict
 def write_job_results(storage: Path, job_id: str, seed: int = 0) -> tuple[Path, dict]:
     """Write a small results group (and previews) where a worker would; the arrays."""
     from icgd_core.results import write_results
-    from icgd_core.workflow_types import ReconstructionResult
+    from icgd_core.workflow_types import ReconstructionResult, RunLog
 
     rng = np.random.default_rng(seed)
     n = 16
@@ -273,10 +273,8 @@ def write_job_results(storage: Path, job_id: str, seed: int = 0) -> tuple[Path, 
         positions_nominal_A=arrays["positions/nominal"],
         positions_calibrated_A=arrays["positions/nominal"],
         positions_final_A=arrays["positions/final"],
-        positions_history={},
-        shifts={"affine": np.zeros((n, 2))},
-        error=(1.0, 0.5),
-        position_update_rms_A=(0.0, 0.1),
+        log=RunLog(shifts={"affine": np.zeros((n, 2))}, error=(1.0, 0.5),
+                   position_update_rms_A=(0.0, 0.1)),
         calibration=None,
         k_cut_invA=None,
         config_json="{}",

@@ -14,7 +14,7 @@ from PIL import Image
 
 from icgd_core.config import ReconstructionConfig, example_config
 from icgd_core.workflow import stage_plan
-from icgd_core.workflow_types import ReconstructionResult
+from icgd_core.workflow_types import ReconstructionResult, RunLog
 from worker.plots import PLOT_NAMES, THUMB_PX, expected_size_px, figures_of, write_plots
 from worker.plots.figures import (
     BOUNDARY_GID,
@@ -61,17 +61,18 @@ def make_result(*, n: int = 6, completed: bool = True, config_json: str | None =
         positions_nominal_A=nominal,
         positions_calibrated_A=calibrated,
         positions_final_A=final,
-        positions_history={},
-        shifts=shifts,
-        error=tuple(np.geomspace(1.0, 1e-2, iterations)),
-        position_update_rms_A=tuple(rng.uniform(0.0, 0.1, iterations)),
+        log=RunLog(
+            shifts=shifts,
+            error=tuple(np.geomspace(1.0, 1e-2, iterations)),
+            position_update_rms_A=tuple(rng.uniform(0.0, 0.1, iterations)),
+            timings_s={"total": 1.5},
+        ),
         calibration=None,
         k_cut_invA=None,
         config_json=config_json or _config(A=2, B=6, C=9, final=3).model_dump_json(),
         completed=completed,
         stage="stage4",
         iteration=iterations,
-        timings_s={"total": 1.5},
     )
 
 
