@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
+from typing import Final, Literal
 
 import numpy as np
 import scipy.ndimage
@@ -31,7 +32,7 @@ __all__ = ["Boundary", "deform_object", "displacement_field_A"]
 
 _MAX_FIXED_POINT_STEPS = 10
 _FIXED_POINT_TOL_A = 1e-6
-_SPLINE_ORDER = 3
+_SPLINE_ORDER: Final = 3
 
 
 class Boundary(enum.Enum):
@@ -43,7 +44,7 @@ class Boundary(enum.Enum):
     """Mirror about the edge (half-sample symmetric)."""
 
 
-def _scipy_mode(boundary: Boundary) -> str:
+def _scipy_mode(boundary: Boundary) -> Literal["nearest", "reflect"]:
     if boundary is Boundary.NEAREST:
         return "nearest"
     elif boundary is Boundary.REFLECT:

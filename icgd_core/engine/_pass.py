@@ -95,11 +95,11 @@ class EpiePass:
         self.scale_real = rdt.type(self.scale)
         self.probe_step = plan.beta / self.scale  # × 1 / max|O_i|² per position
         n = plan.n_positions
-        self.num = np.zeros((n, 2), rdt) if gd else None  # raw sums of 2g (see gradient.py)
-        self.den = np.zeros((n, 2), rdt) if gd else None
-        if gd:
-            self.num_rows = list(self.num)
-            self.den_rows = list(self.den.reshape(n, 2, 1, 1))
+        # Raw sums of 2g (see gradient.py); every position's rows, when GD runs (else empty).
+        self.num = np.zeros((n if gd else 0, 2), rdt)
+        self.den = np.zeros((n if gd else 0, 2), rdt)
+        self.num_rows = list(self.num)
+        self.den_rows = list(self.den.reshape(-1, 2, 1, 1))
         self.residual_sum = 0.0
         self.block = max(1, min(plan.max_batch, _PROBE_BLOCK_ELEMENTS // (k * k)))
         if not update_probe:
@@ -107,9 +107,7 @@ class EpiePass:
         self.ws = plan._workspace_for(capacity)
         kh = k + 2 * HALO_PX
         self.halo_windows = sliding_window_view(self.obj, (kh, kh))
-        self.object_windows = (
-            sliding_window_view(self.obj, (k, k), writeable=True) if update_object else None
-        )
+        self.object_windows = sliding_window_view(self.obj, (k, k), writeable=update_object)
 
     def run(self, batches: Sequence[np.ndarray]) -> None:
         """Every batch in order. With the probe fixed, the shifted probes of each run of

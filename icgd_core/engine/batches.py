@@ -68,6 +68,7 @@ def make_batches(
         count = _n_batches(cell_id, colour)
         if best is None or count < best[0]:
             best = (count, cell_id, colour)
+    assert best is not None  # the loop ran at least once: separation_px ≥ 1
     _, cell_id, colour = best
     order = np.lexsort((rng.random(n), cell_id))
     sorted_cells = cell_id[order]

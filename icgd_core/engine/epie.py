@@ -30,6 +30,7 @@ position per batch, each position meeting the object and probe that every earlie
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -128,6 +129,8 @@ class EpiePlan:
         else:
             raise ConfigError(f"engine.device: unknown device {config.device!r}",
                               field="engine.device")
+        self.complex_dtype: np.dtype[Any]
+        self.real_dtype: np.dtype[Any]
         if config.precision is Precision.SINGLE:
             self.complex_dtype, self.real_dtype = np.dtype(np.complex64), np.dtype(np.float32)
         elif config.precision is Precision.DOUBLE:
