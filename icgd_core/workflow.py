@@ -109,7 +109,7 @@ class _Run:
         self.log: RunLog = checkpoint.log
         self.stage_b: StageBSnapshot | None = checkpoint.stage_b
         self.k_cut: float | None = checkpoint.k_cut_invA
-        self.probe_hold = probe_hold_reason(config)
+        self.probe_hold = probe_hold_reason(config, plan.noise_model)
 
     # -- the stages' position updates -------------------------------------------------------
     def _pieces(self, stage_iteration: int) -> int:

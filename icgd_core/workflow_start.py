@@ -46,11 +46,11 @@ SHIFT_CLASSES = ("affine", "line", "lpf", "hpf", "unconstrained")
 """The per-class shift accumulators of a run (results' ``shifts/<name>``)."""
 
 
-def probe_hold_reason(config: ReconstructionConfig) -> str | None:
+def probe_hold_reason(config: ReconstructionConfig, noise_model: NoiseModel) -> str | None:
     """Why ``icgd``'s stage 2 holds the probe (``affine.probe``), or none when it refines it.
 
-    ``auto`` holds it when the defocus exceeds the probe's depth of field ``λ / α²`` (see
-    :class:`~icgd_core.config.ProbeDuringAffine`).
+    ``auto`` holds it on counted data (``noise_model`` ``poisson``) when the defocus exceeds
+    the probe's depth of field ``λ / α²`` (see :class:`~icgd_core.config.ProbeDuringAffine`).
     """
     choice = config.affine.probe
     if config.mode is not Mode.ICGD or not config.affine.enabled or config.engine.beta == 0:
@@ -62,12 +62,13 @@ def probe_hold_reason(config: ReconstructionConfig) -> str | None:
     if choice is ProbeDuringAffine.AUTO:
         exp = config.experiment
         depth_A = wavelength_A(exp.energy_eV) / (exp.semiangle_mrad * 1e-3) ** 2
-        if abs(exp.defocus_A) <= depth_A:
+        if noise_model is not NoiseModel.POISSON or abs(exp.defocus_A) <= depth_A:
             return None
         return (
-            f"affine.probe = auto: the probe is held during stage 2, because the defocus "
-            f"({exp.defocus_A:g} Å) exceeds the probe's depth of field ({depth_A:.0f} Å), where "
-            "a change of the probe's defocus and a uniform scaling of the scan look alike"
+            f"affine.probe = auto: the probe is held during stage 2, because the data are "
+            f"counted and the defocus ({exp.defocus_A:g} Å) exceeds the probe's depth of field "
+            f"({depth_A:.0f} Å), where a change of the probe's defocus and a uniform scaling of "
+            "the scan look alike and shot noise drives both"
         )
     raise ValueError(f"unknown affine.probe {choice!r}")
 

@@ -84,16 +84,18 @@ class ProbeDuringAffine(StrEnum):
     """Whether ``icgd``'s stage 2 (the affine, line and LPF constraints) also refines the probe."""
 
     AUTO = "auto"
-    """``hold`` when the probe is defocused beyond its depth of field (``|defocus| > λ / α²``),
-    else ``refine``. With a defocused probe a change of its defocus and a uniform scaling of
-    the scan (with the object) give nearly the same patterns, so a probe refined while the
-    affine constraint amplifies the shifts' uniform part lets the scan's scale follow the
-    probe's drift. Measured (16 × 16 simulated mixture, sharp columns, A 10 / B 60 / C 80 /
-    final 10; RMS error from 0.262 Å nominal): at 200 Å defocus and 1e5 e/Å² the affine part
-    grew from 0.12 to 0.31 Å with the probe refined (0.345 Å in all) and fell to 0.04 Å with it
-    held (0.183 Å); at 100 Å 0.238 → 0.173 Å; noise-free at 200 Å 0.0078 → 0.0002 Å; the shared
-    150 Å multislice file (A 10 / B 80 / C 110 / final 10) 0.0138 Å held. In focus, holding it
-    is worse (noise-free 0.0143 → 0.0243 Å), so ``auto`` refines it there."""
+    """``hold`` on counted data (the ``poisson`` noise model) when the probe is defocused
+    beyond its depth of field (``|defocus| > λ / α²``), else ``refine``. With a defocused probe
+    a change of its defocus and a uniform scaling of the scan (with the object) give nearly
+    the same patterns; with shot noise, a probe refined while the affine constraint amplifies
+    the shifts' uniform part lets the scan's scale follow the probe's drift. Measured (16 × 16
+    simulated mixture, sharp columns, A 10 / B 60 / C 80 / final 10; RMS error from 0.262 Å
+    nominal), refined → held: at 200 Å defocus and 1e5 e/Å² 0.345 → 0.158 Å (the affine part
+    0.31 → 0.07 Å, from 0.12 Å nominal), at 100 Å 0.238 → 0.148 Å; at 1e6 e/Å² 0.183 →
+    0.128 Å (200 Å) and 0.073 → 0.043 Å (100 Å). Noise-free data keep the probe refined: on
+    the shared 150 Å multislice file (A 10 / B 80 / C 110 / final 10) refined ends at
+    0.0012 Å, held at 0.062 Å. In focus, holding it is worse too (noise-free 0.014 →
+    0.024 Å)."""
     HOLD = "hold"
     """The probe stays as it is in stage 2 and is refined again from stage 3 on."""
     REFINE = "refine"
@@ -108,10 +110,10 @@ class AffineConfig(_Strict):
     weight: Annotated[float, Field(gt=0, le=50)] = 4.0
     """W_A: weight of the fitted affine component; (0, 50]."""
     probe: ProbeDuringAffine = ProbeDuringAffine.AUTO
-    """Whether ``icgd``'s stage 2 refines the probe: ``auto`` holds it when the defocus exceeds
-    the probe's depth of field λ/α² (there a defocus change and a scan scaling look alike and
-    the affine constraint follows the probe's drift), else refines it; ``hold``; ``refine``
-    (the paper)."""
+    """Whether ``icgd``'s stage 2 refines the probe: ``auto`` holds it on counted data when the
+    defocus exceeds the probe's depth of field λ/α² (there a defocus change and a scan scaling
+    look alike, and with shot noise the affine constraint follows the probe's drift), else
+    refines it; ``hold``; ``refine`` (the paper)."""
 
 
 class LineConfig(_Strict):

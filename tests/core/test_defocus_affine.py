@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from icgd_core.config import ProbeDuringAffine, ReconstructionConfig
+from icgd_core.config import NoiseModel, ProbeDuringAffine, ReconstructionConfig
 from icgd_core.simulate import CrystalParams, ErrorCase, SimulationParams, simulate
 from icgd_core.simulate.writer import dataset_from_simulation
 from icgd_core.workflow import reconstruct
@@ -69,7 +69,7 @@ def test_a_defocused_probe_is_held_and_the_scan_scale_stays_put(defocused):
     start_affine = _affine_part_A(nominal - true, nominal)
 
     config, held, messages = _run(sim, dataset, ProbeDuringAffine.AUTO)
-    assert probe_hold_reason(config) is not None
+    assert probe_hold_reason(config, NoiseModel.POISSON) is not None
     assert any("held during stage 2" in m for m in messages), messages
     assert _rms_A(held.positions_final_A - true) < start
     assert _affine_part_A(held.positions_final_A - true, nominal) < start_affine
@@ -79,7 +79,9 @@ def test_a_defocused_probe_is_held_and_the_scan_scale_stays_put(defocused):
     assert _affine_part_A(refined.positions_final_A - true, nominal) > start_affine
 
 
-def test_auto_refines_an_in_focus_probe_and_holds_a_defocused_one(defocused):
+def test_auto_holds_only_a_defocused_probe_on_counted_data(defocused):
+    """Noise-free data keep the probe refined at any defocus: on the shared 150 Å multislice
+    file holding it ends at 0.062 Å where refining it reaches 0.0012 Å."""
     sim, _ = defocused
     base = sim.to_config().model_dump(mode="json")
     depth_A = 0.041757 / 0.030**2  # λ / α² at 80 keV, 30 mrad: 46 Å
@@ -87,9 +89,12 @@ def test_auto_refines_an_in_focus_probe_and_holds_a_defocused_one(defocused):
                             (-1.1 * depth_A, True)):
         base["experiment"]["defocus_A"] = defocus_A
         config = ReconstructionConfig.model_validate(base)
-        assert (probe_hold_reason(config) is not None) is held, defocus_A
+        assert (probe_hold_reason(config, NoiseModel.POISSON) is not None) is held, defocus_A
+        assert probe_hold_reason(config, NoiseModel.AMPLITUDE) is None, defocus_A
     base["experiment"]["defocus_A"] = 0.0
     base["affine"]["probe"] = "hold"
-    assert probe_hold_reason(ReconstructionConfig.model_validate(base)) is not None
+    config = ReconstructionConfig.model_validate(base)
+    assert probe_hold_reason(config, NoiseModel.AMPLITUDE) is not None
     base["mode"] = "gd"
-    assert probe_hold_reason(ReconstructionConfig.model_validate(base)) is None
+    config = ReconstructionConfig.model_validate(base)
+    assert probe_hold_reason(config, NoiseModel.POISSON) is None
