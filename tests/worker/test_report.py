@@ -45,7 +45,7 @@ def mos2_result(pixel_A: float = 0.2, side_A: float = 24.0, **changes):
     return dataclasses.replace(
         base, object=obj, object_origin_A=origin, pixel_size_A=pixel_A,
         positions_nominal_A=positions, positions_calibrated_A=positions,
-        positions_final_A=positions, shifts={}, **changes)
+        positions_final_A=positions, log=dataclasses.replace(base.log, shifts={}), **changes)
 
 
 @pytest.fixture(scope="module")
@@ -163,8 +163,9 @@ def test_the_report_is_self_contained_with_every_section(measured, tmp_path):
                           "shear_deg": 0.0},
         "transpose_detected": False,
     }
+    timings = {"calibration": 1.25, "total": 10.5}
     result = dataclasses.replace(result, calibration=calibration,
-                                 timings_s={"calibration": 1.25, "total": 10.5})
+                                 log=dataclasses.replace(result.log, timings_s=timings))
     plots = write_plots(result, tmp_path / "previews")
     path = write_report(result, tmp_path / "report.html", plots=plots, precision=outcome,
                         attrs={"job_id": "job-1", "dataset_id": "ds-1"})
