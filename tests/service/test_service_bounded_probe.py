@@ -89,10 +89,13 @@ def test_the_service_probes_lightly_and_the_worker_scan_is_bounded(store, tmp_pa
     path = _dense_h5(tmp_path / "counted.h5")
     record = _record(store, path)
     store.update_dataset(record.id, "probing")
-    settings = Settings(storage_dir=tmp_path / "s", probe_cpu_s=1)
+    # The service's probe reads no value: it passes where the scan below runs out of CPU (the
+    # limit is generous because the child's own imports cost CPU too).
+    settings = Settings(storage_dir=tmp_path / "s", probe_cpu_s=30)
     probed = finalize_dataset(store, record.id, {}, settings)
-    assert probed.status == "verifying", probed.reason  # no value read: 1 s of CPU is plenty
+    assert probed.status == "verifying", probed.reason
     assert probed.info["n_frames"] > 0
+    assert not probed.info.get("values_checked")
     done = Verifier(store, "w", VerifySettings(cpu_s=1)).verify_next()
     assert done.status == "invalid"
     assert "took more than 1 s of CPU" in done.reason
