@@ -35,10 +35,11 @@ def _record(store, path: Path, metadata: dict | None = None):
     return store.create_dataset("alice", "d", files, metadata or {})
 
 
-def _dense_h5(path: Path, gib: int = 2) -> Path:
+def _dense_h5(path: Path, gib: int = 2, *, empty_end: bool = False) -> Path:
     """``gib`` GiB of counted uint16 frames (Poisson, 0.2 per pixel) in gzip chunks: about a
     tenth of that on disk and seconds of CPU to decompress and scan. Every chunk holds the
-    same compressed bytes, written directly, so that making the file costs nothing."""
+    same compressed bytes, written directly, so that making the file costs nothing.
+    ``empty_end``: the last chunk's 8 frames are zero, which a value scan refuses."""
     rng = np.random.default_rng(0)
     chunk = rng.poisson(0.2, size=(8, 256, 256)).astype(np.uint16)
     packed = zlib.compress(chunk.tobytes(), 6)
@@ -49,6 +50,9 @@ def _dense_h5(path: Path, gib: int = 2) -> Path:
         )
         for i in range(n):
             d.id.write_direct_chunk((8 * i, 0, 0), packed)
+        if empty_end:
+            zeros = zlib.compress(np.zeros_like(chunk).tobytes(), 6)
+            d.id.write_direct_chunk((8 * (n - 1), 0, 0), zeros)
     return path
 
 
@@ -86,16 +90,16 @@ def test_a_file_expensive_to_read_is_stopped_by_the_cpu_limit(store, tmp_path):
 
 
 def test_the_service_probes_lightly_and_the_worker_scan_is_bounded(store, tmp_path):
-    path = _dense_h5(tmp_path / "counted.h5")
+    path = _dense_h5(tmp_path / "counted.h5", empty_end=True)
     record = _record(store, path)
     store.update_dataset(record.id, "probing")
-    # The service's probe reads no value: it passes where the scan below runs out of CPU (the
-    # limit is generous because the child's own imports cost CPU too).
+    # The service's probe reads no value: a value scan would refuse the empty frames at the
+    # end (or run out of CPU first, as the worker's does below). The limit is generous because
+    # the child's own imports cost CPU too.
     settings = Settings(storage_dir=tmp_path / "s", probe_cpu_s=30)
     probed = finalize_dataset(store, record.id, {}, settings)
     assert probed.status == "verifying", probed.reason
     assert probed.info["n_frames"] > 0
-    assert not probed.info.get("values_checked")
     done = Verifier(store, "w", VerifySettings(cpu_s=1)).verify_next()
     assert done.status == "invalid"
     assert "took more than 1 s of CPU" in done.reason
