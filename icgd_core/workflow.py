@@ -382,12 +382,12 @@ def reconstruct(
     owned = dataset.single_use
     patterns = dataset.take_patterns() if owned else dataset.patterns
     # On resume the same patterns give the same decision (no state behind it).
-    decision, resolved = decide_upsample(patterns, config)
+    decision, resolved, geometry = decide_upsample(patterns, config)
     message = decision.message() if decision.chosen else None
     if resume_from is None:
         checkpoint, patterns = initial_checkpoint(
-            dataset, resolved, callback, patterns, message, config_json=config.model_dump_json(),
-            owned=owned,
+            dataset, resolved, callback, patterns, geometry, message,
+            config_json=config.model_dump_json(), owned=owned,
         )
         if config.calibration.enabled:
             message = None  # the calibration's report carried it
@@ -397,13 +397,13 @@ def reconstruct(
         checkpoint = resume_from
         if checkpoint.patterns_transposed:
             patterns = transpose_patterns(patterns, owned=owned)
-        window = patterns.shape[-1] * decision.factor
+        window = geometry.window_px
         if np.shape(checkpoint.state.probe) != (window, window):
             raise ValueError(
                 f"the checkpoint's {np.shape(checkpoint.state.probe)} probe does not match the "
                 f"{window}-px window of engine.upsample = {decision.factor} on these patterns"
             )
-    plan = EpiePlan(patterns, resolved.engine, overwrite=owned)
+    plan = EpiePlan(patterns, resolved.engine, geometry=geometry, overwrite=owned)
     del patterns  # owned: they are the plan's amplitudes now
     check_counts(plan.mean_intensity, config, plan.noise_model)
     ny, nx = dataset.scan_shape

@@ -17,6 +17,7 @@ from icgd_core.calibration import (
 from icgd_core.checkpoint import Checkpoint
 from icgd_core.config import (
     ConfigError,
+    Geometry,
     Mode,
     NoiseModel,
     ProbeDuringAffine,
@@ -80,15 +81,18 @@ def rms_A(update_A: np.ndarray) -> float:
 
 def decide_upsample(
     patterns: np.ndarray, config: ReconstructionConfig
-) -> tuple[UpsampleDecision, ReconstructionConfig]:
-    """``engine.upsample`` for these patterns (:mod:`icgd_core.engine.upsampling`) and the
-    config with that factor in place of ``auto`` (for the engine; the run keeps ``config``)."""
-    geometry = check_geometry(config, patterns.shape[-2:])
+) -> tuple[UpsampleDecision, ReconstructionConfig, Geometry]:
+    """``engine.upsample`` for these patterns (:mod:`icgd_core.engine.upsampling`), the config
+    with that factor in place of ``auto`` (for the engine; the run keeps ``config``) and its
+    geometry: the one derivation of the run's window and pixel, which the initial state and
+    the engine's plan are both given."""
+    detector = check_geometry(config, patterns.shape[-2:])
     decision = choose_upsample(
-        patterns, config.engine.upsample, bright_field_radius_px=geometry.aperture_radius_px
+        patterns, config.engine.upsample, bright_field_radius_px=detector.aperture_radius_px
     )
     engine = config.engine.model_copy(update={"upsample": decision.factor})
-    return decision, config.model_copy(update={"engine": engine})
+    resolved = config.model_copy(update={"engine": engine})
+    return decision, resolved, check_geometry(resolved, patterns.shape[-2:])
 
 
 def transpose_patterns(patterns: np.ndarray, *, owned: bool) -> np.ndarray:
@@ -111,15 +115,16 @@ def initial_checkpoint(
     config: ReconstructionConfig,
     callback: Callable[[ProgressReport], None] | None,
     patterns: np.ndarray,
+    geometry: Geometry,
     message: str | None = None, *, config_json: str, owned: bool = False,
 ) -> tuple[Checkpoint, np.ndarray]:
     """Stage 0 and the initial engine state, as a checkpoint at iteration 0 (and the patterns
-    as calibrated). ``config`` has ``engine.upsample`` resolved (:func:`decide_upsample`);
-    ``config_json`` is the run's own config, as the checkpoint records it. ``message`` rides on
-    the calibration's report. ``owned``: ``patterns`` are the caller's alone (a single-use
-    dataset's), so a transposition found by the calibration is made in place."""
+    as calibrated). ``config`` has ``engine.upsample`` resolved (:func:`decide_upsample`), and
+    ``geometry`` is its :func:`~icgd_core.config.check_geometry`; ``config_json`` is the run's
+    own config, as the checkpoint records it. ``message`` rides on the calibration's report.
+    ``owned``: ``patterns`` are the caller's alone (a single-use dataset's), so a transposition
+    found by the calibration is made in place."""
     started = time.perf_counter()
-    geometry = check_geometry(config, patterns.shape[-2:])
     nominal = np.asarray(dataset.positions_nominal_A, dtype=np.float64)
     calibrated = nominal
     calibration: dict[str, Any] | None = None
@@ -161,13 +166,7 @@ def initial_checkpoint(
                     message=message,
                 )
             )
-    factor = config.engine.upsample
-    if not isinstance(factor, int):
-        raise ValueError(f"engine.upsample: resolve {factor!r} first (decide_upsample)")
-    state = initial_state(
-        patterns, calibrated, geometry.pixel_size_A, config.experiment, config.data,
-        upsample=factor,
-    )
+    state = initial_state(patterns, calibrated, geometry, config.experiment, config.data)
     rng = np.random.default_rng(config.seed)
     checkpoint = Checkpoint(
         config_json=config_json,

@@ -25,6 +25,12 @@ class Geometry(_Strict):
     aperture_radius_px: float
     probe_radius_A: float
 
+    @property
+    def upsample(self) -> int:
+        """``window_px / detector_px``: how many times finer the object grid is than the
+        detector defines."""
+        return self.window_px // self.detector_px
+
 
 def check_geometry(
     config: ReconstructionConfig,

@@ -38,6 +38,7 @@ from icgd_core.config import (
     ConfigError,
     Device,
     EngineConfig,
+    Geometry,
     NoiseModel,
     PositionsConfig,
     Precision,
@@ -65,17 +66,27 @@ _THREADED_FFT_ELEMENTS = 1 << 18
 """Batched FFTs smaller than this (B·K² elements) run on one thread: faster on small ones."""
 
 
-def _plan_upsample(config: EngineConfig) -> int:
-    """The plan's factor: ``engine.upsample``, with ``auto`` as 1. ``auto`` is decided on the
-    data by the workflow (:func:`.upsampling.choose_upsample`), which then builds the plan with
-    the chosen integer; a plan built directly from an ``auto`` config runs the detector's grid,
-    as the states of :func:`.state.initial_state`'s default do."""
+def _plan_upsample(config: EngineConfig, geometry: Geometry | None, detector_px: int) -> int:
+    """The plan's factor: ``geometry``'s (:func:`icgd_core.config.check_geometry` of the run's
+    config, ``engine.upsample`` resolved), or without one the detector's grid. An integer
+    ``engine.upsample`` other than the geometry's is refused: the window is derived once."""
+    factor = 1 if geometry is None else geometry.upsample
+    if geometry is not None and geometry.detector_px != detector_px:
+        raise ValueError(
+            f"geometry: made for a {geometry.detector_px}-px detector, the patterns have "
+            f"{detector_px} px"
+        )
     if isinstance(config.upsample, Upsample):
         if config.upsample is Upsample.AUTO:
-            return 1
+            return factor
         raise ConfigError(f"engine.upsample: unknown choice {config.upsample!r}",
                           field="engine.upsample")
-    return int(config.upsample)
+    if int(config.upsample) != factor:
+        raise ValueError(
+            f"engine.upsample = {config.upsample}: pass the Geometry of check_geometry for it "
+            f"(the plan's window is the geometry's, here {factor} × the detector)"
+        )
+    return factor
 
 
 def _resolve_noise_model(model: NoiseModel, counted: bool) -> NoiseModel:
@@ -109,6 +120,8 @@ class EpiePlan:
     ``patterns``: measured intensities ``(N, K, K)``, zero frequency at ``[0, 0]`` (ifftshifted,
     as :func:`icgd_core.io.load_dataset` returns them); negative values (background subtraction)
     count as zero. The plan owns reusable buffers, so one plan serves one pass at a time.
+    ``geometry`` (:func:`icgd_core.config.check_geometry` of the config with ``engine.upsample``
+    resolved) sets the model's window; without it the window is the detector's.
 
     ``overwrite``: the caller hands ``patterns`` over (nobody reads them afterwards): when they
     are a writeable C-contiguous array of the engine's real dtype, the amplitudes ``√I`` are
@@ -117,7 +130,8 @@ class EpiePlan:
     are a new array and ``patterns`` are left as they are. The values are the same either way.
     """
 
-    def __init__(self, patterns: np.ndarray, config: EngineConfig, *, overwrite: bool = False):
+    def __init__(self, patterns: np.ndarray, config: EngineConfig, *,
+                 geometry: Geometry | None = None, overwrite: bool = False):
         if config.device is Device.CPU:
             pass
         elif config.device is Device.GPU:
@@ -191,7 +205,7 @@ class EpiePlan:
         self.alpha = float(config.alpha)
         self.beta = float(config.beta)
         self.workers = int(config.workers) if config.workers is not None else default_workers()
-        self.upsample = _plan_upsample(config)
+        self.upsample = _plan_upsample(config, geometry, patterns.shape[1])
         detector = patterns.shape[1]
         k = detector * self.upsample
         # Index of each detector frequency (in the amplitudes' FFT order) in the model window.

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from icgd_core.config import DataConfig, ExperimentConfig
+from icgd_core.config import DataConfig, ExperimentConfig, Geometry
 from icgd_core.physics import make_probe
 
 from .grid import HALO_PX, object_grid, windows
@@ -109,20 +109,20 @@ def initial_object(shape: tuple[int, int], dtype=np.complex64) -> np.ndarray:
 def initial_state(
     patterns: np.ndarray,
     positions_A: np.ndarray,
-    pixel_size_A: float,
+    geometry: Geometry,
     experiment: ExperimentConfig,
     data: DataConfig,
     *,
     margin_px: int | None = None,
-    upsample: int = 1,
 ) -> EngineState:
     """The starting state: probe from physics, object of ones, grid sized from the positions.
 
     ``patterns``: intensities ``(N, K, K)``; the probe carries their mean sum (Parseval, with the
     orthonormal FFT). The detector pixel is ``experiment``'s times ``data.detector_bin``.
-    ``margin_px`` (default ``8 + 10 %`` of the scan's extent) leaves room for positions to move.
-    ``upsample``: the probe window is ``upsample × K`` pixels of ``pixel_size_A`` (which the
-    caller has divided by ``upsample``), the same Δk, the probe's aperture unchanged.
+    ``geometry`` (:func:`icgd_core.config.check_geometry` of the run's config, ``engine.upsample``
+    resolved): the probe window is its ``window_px`` pixels of its ``pixel_size_A``, the same Δk
+    as the detector's, the probe's aperture unchanged. ``margin_px`` (default ``8 + 10 %`` of
+    the scan's extent) leaves room for positions to move.
     """
     patterns = np.asarray(patterns)
     if patterns.ndim != 3 or patterns.shape[1] != patterns.shape[2]:
@@ -133,9 +133,12 @@ def initial_state(
             f"positions_A: need ({patterns.shape[0]}, 2) positions for {patterns.shape[0]} "
             f"patterns, got {positions.shape}"
         )
-    if not (isinstance(upsample, int) and upsample >= 1):
-        raise ValueError(f"upsample: need a whole number ≥ 1, got {upsample!r}")
-    k = patterns.shape[1] * upsample
+    if geometry.detector_px != patterns.shape[1]:
+        raise ValueError(
+            f"geometry: made for a {geometry.detector_px}-px detector, the patterns have "
+            f"{patterns.shape[1]} px"
+        )
+    k, pixel_size_A = geometry.window_px, geometry.pixel_size_A
     if margin_px is None:
         extent_px = float(np.max(np.ptp(positions, axis=0))) / pixel_size_A
         margin_px = 8 + int(np.ceil(0.1 * extent_px))

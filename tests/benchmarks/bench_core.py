@@ -21,7 +21,13 @@ import time
 import numpy as np
 import scipy.fft
 
-from icgd_core.config import EngineConfig, PositionsConfig
+from icgd_core.config import (
+    EngineConfig,
+    ExperimentConfig,
+    PositionsConfig,
+    ReconstructionConfig,
+    check_geometry,
+)
 from icgd_core.engine import (
     HALO_PX,
     EngineState,
@@ -133,7 +139,12 @@ def main() -> None:
     for name, scan, k in CASES:
         patterns, state = _dataset(scan, k, np.random.default_rng(0))
         n = patterns.shape[0]
-        plan = EpiePlan(patterns, EngineConfig(upsample=args.upsample))
+        engine = EngineConfig(upsample=args.upsample)
+        experiment = ExperimentConfig(energy_eV=ENERGY_EV, semiangle_mrad=SEMIANGLE_MRAD,
+                                      detector_pixel_mrad=DETECTOR_PIXEL_MRAD, scan_step_A=STEP_A)
+        geometry = check_geometry(ReconstructionConfig(experiment=experiment, engine=engine),
+                                  (k, k))
+        plan = EpiePlan(patterns, engine, geometry=geometry)
         state = _upsampled(state, args.upsample)
         del patterns
         _time_iteration(plan, state, 0)  # warm-up: buffers, FFT plans

@@ -203,14 +203,7 @@ def test_memory_estimate_object_covers_the_engines_grid():
         geometry = check_geometry(config, (32, 32))
         positions = raster_positions((20, 30), 0.3, rotation_deg=rotation)
         patterns = np.ones((600, 32, 32), np.float32)
-        state = initial_state(
-            patterns,
-            positions,
-            geometry.pixel_size_A,
-            config.experiment,
-            config.data,
-            upsample=upsample,
-        )
+        state = initial_state(patterns, positions, geometry, config.experiment, config.data)
         est = estimate_job_memory(config, (20, 30), (32, 32))
         assert est.pixel_size_A == pytest.approx(geometry.pixel_size_A)
         for mine, engine in zip(est.object_shape, state.object.shape, strict=True):

@@ -16,6 +16,8 @@ from icgd_core.config import (
     ExperimentConfig,
     PositionsConfig,
     Precision,
+    ReconstructionConfig,
+    check_geometry,
 )
 from icgd_core.engine import (
     HALO_PX,
@@ -41,6 +43,23 @@ from icgd_core.simulate import ErrorCase, SimulationParams, simulate
 
 K_SMALL = 32
 PIXEL_A = 0.4
+
+
+def _geometry(experiment, detector_px, upsample=1, data=None):
+    """The run's geometry, as the workflow derives it, for a ``detector_px`` detector."""
+    config = ReconstructionConfig(experiment=experiment, data=data or DataConfig(),
+                                  engine=EngineConfig(upsample=upsample))
+    return check_geometry(config, (detector_px, detector_px))
+
+
+def _small_experiment():
+    """The small synthetic problems' experiment: ``K_SMALL`` pixels of ``PIXEL_A`` on the object
+    grid, an 8-pixel aperture."""
+    pixel_invA = 1.0 / (K_SMALL * PIXEL_A)
+    semiangle_mrad = 8.0 * pixel_invA * wavelength_A(80e3) * 1e3
+    return ExperimentConfig(energy_eV=80e3, semiangle_mrad=semiangle_mrad,
+                            detector_pixel_invA=pixel_invA, scan_step_A=0.5)
+
 MULTISLICE_ITERATIONS = 30
 
 
@@ -328,8 +347,8 @@ def test_same_seed_same_result_and_input_untouched(sim_none_16):
     patterns = np.fft.ifftshift(np.asarray(sim_none_16.patterns).reshape(-1, k, k), axes=(-2, -1))
     plan = EpiePlan(patterns, EngineConfig())
     exp = sim_none_16.params.experiment()
-    state = initial_state(patterns, sim_none_16.positions_nominal_A, sim_none_16.pixel_size_A,
-                          exp, DataConfig())
+    state = initial_state(patterns, sim_none_16.positions_nominal_A, _geometry(exp, k), exp,
+                          DataConfig())
     before = [np.array(a) for a in (state.object, state.probe, state.positions_A)]
     runs = []
     for seed in (11, 11, 12):
@@ -366,8 +385,8 @@ def test_counted_data_give_the_same_reconstruction(sim_none_16):
     for scale in (1.0, 1.0000003, 1e7):
         scaled = patterns * np.float32(scale)
         plan = EpiePlan(scaled, EngineConfig(workers=1))
-        s = initial_state(scaled, sim_none_16.positions_nominal_A, sim_none_16.pixel_size_A,
-                          exp, DataConfig())
+        s = initial_state(scaled, sim_none_16.positions_nominal_A, _geometry(exp, k), exp,
+                          DataConfig())
         rng = np.random.default_rng(3)
         for _ in range(3):
             r = epie_iteration(plan, s, rng=rng, update_object=True, update_probe=True,
@@ -406,8 +425,9 @@ def test_epie_reconstructs_a_simulated_object(sim_defocused):
     k = sim.probe_true.shape[0]
     patterns = np.fft.ifftshift(np.asarray(sim.patterns).reshape(-1, k, k), axes=(-2, -1))
     plan = EpiePlan(patterns, EngineConfig())
-    state = initial_state(patterns, sim.positions_true_A, sim.pixel_size_A,
-                          sim.params.experiment(), DataConfig())
+    exp = sim.params.experiment()
+    state = initial_state(patterns, sim.positions_true_A, _geometry(exp, k), exp, DataConfig())
+    assert state.pixel_size_A == pytest.approx(sim.pixel_size_A)
     initial = _evaluate(plan, state)
     rng = np.random.default_rng(0)
     for iteration in range(60):
@@ -431,7 +451,9 @@ def test_epie_on_the_multislice_dataset(shared_mixture_path):
     patterns = np.fft.ifftshift(cube.reshape(-1, *cube.shape[-2:]), axes=(-2, -1))
     experiment = ExperimentConfig(energy_eV=80e3, semiangle_mrad=30.0,
                                   detector_pixel_mrad=1.8975, scan_step_A=0.3)
-    state = initial_state(patterns, true, 0.343848, experiment, DataConfig())
+    state = initial_state(patterns, true, _geometry(experiment, patterns.shape[-1]), experiment,
+                          DataConfig())
+    assert state.pixel_size_A == pytest.approx(0.343848, rel=1e-5)
     # 1024 overlapping positions update the probe 1024 times per pass: a full step (β = 1)
     # makes it jitter around the multislice data's single-slice floor, so take β = 0.1.
     plan = EpiePlan(patterns, EngineConfig(beta=0.1))
@@ -453,7 +475,9 @@ def test_initial_state_from_physics():
     positions = positions.reshape(-1, 2) * 0.5
     exp = ExperimentConfig(energy_eV=80e3, semiangle_mrad=20.0, detector_pixel_invA=0.06,
                            scan_step_A=0.5)
-    state = initial_state(patterns, positions, 1 / (32 * 0.12), exp, DataConfig(detector_bin=2))
+    binned = DataConfig(detector_bin=2)
+    state = initial_state(patterns, positions, _geometry(exp, 32, data=binned), exp, binned)
+    assert state.pixel_size_A == pytest.approx(1 / (32 * 0.12))
     assert np.sum(np.abs(state.probe) ** 2) == pytest.approx(patterns.sum((1, 2)).mean(),
                                                               rel=1e-5)
     expected = make_probe(32, 80e3, 20.0, 0.12, Aberrations(), total_intensity=1.0)
@@ -555,7 +579,8 @@ def _band_limited_problem(upsample: int):
 @pytest.mark.parametrize("upsample", [1, 2, 3])
 def test_upsampled_model_reproduces_band_limited_data(upsample):
     patterns, state = _band_limited_problem(upsample)
-    plan = EpiePlan(patterns, EngineConfig(upsample=upsample))
+    plan = EpiePlan(patterns, EngineConfig(upsample=upsample),
+                    geometry=_geometry(_small_experiment(), K_SMALL, upsample))
     assert plan.window_px == K_SMALL * upsample
     assert plan.detector_px == K_SMALL
 
@@ -588,7 +613,8 @@ def _upsampled_sparse_problem():
 @pytest.mark.parametrize("batched", [True, False], ids=["batched", "one-per-batch"])
 def test_upsampled_pass_matches_the_reference(batched):
     patterns, state = _upsampled_sparse_problem()
-    plan = EpiePlan(patterns, EngineConfig(upsample=2))
+    plan = EpiePlan(patterns, EngineConfig(upsample=2),
+                    geometry=_geometry(_small_experiment(), K_SMALL, 2))
     _check_pass_against_the_reference(patterns, state, plan, batched, seed=3)
 
 
@@ -596,16 +622,23 @@ def test_upsampled_initial_state_and_geometry():
     patterns, state = _band_limited_problem(2)
     exp = ExperimentConfig(energy_eV=80e3, semiangle_mrad=20.0,
                            detector_pixel_invA=1 / (K_SMALL * PIXEL_A), scan_step_A=0.5)
-    start = initial_state(patterns, state.positions_A, PIXEL_A / 2, exp, DataConfig(),
-                          upsample=2)
+    start = initial_state(patterns, state.positions_A, _geometry(exp, K_SMALL, 2), exp,
+                          DataConfig())
     assert start.probe.shape == (2 * K_SMALL, 2 * K_SMALL)
-    assert start.pixel_size_A == PIXEL_A / 2
+    assert start.pixel_size_A == pytest.approx(PIXEL_A / 2)
     # The same aperture on the same Δk: the coarse probe's spectrum, zero-padded.
-    coarse = initial_state(patterns, state.positions_A, PIXEL_A, exp, DataConfig())
+    coarse = initial_state(patterns, state.positions_A, _geometry(exp, K_SMALL), exp,
+                           DataConfig())
     spectrum_fine = np.fft.fft2(start.probe, norm="ortho")
     spectrum_coarse = np.fft.fft2(coarse.probe, norm="ortho")
     freq = np.round(np.fft.fftfreq(K_SMALL) * K_SMALL).astype(int) % (2 * K_SMALL)
     np.testing.assert_allclose(np.abs(spectrum_fine[freq[:, None], freq[None, :]]),
                                np.abs(spectrum_coarse), atol=1e-6)
-    with pytest.raises(ValueError, match="upsample"):
-        initial_state(patterns, state.positions_A, PIXEL_A, exp, DataConfig(), upsample=0)
+    # The window is derived once, by check_geometry: a geometry of another detector, or a plan
+    # asked for a factor its geometry does not have, is refused.
+    with pytest.raises(ValueError, match="geometry: made for a 64-px detector"):
+        initial_state(patterns, state.positions_A, _geometry(exp, 2 * K_SMALL), exp, DataConfig())
+    with pytest.raises(ValueError, match=r"engine\.upsample = 2: pass the Geometry"):
+        EpiePlan(patterns, EngineConfig(upsample=2))
+    with pytest.raises(ValueError, match=r"engine\.upsample = 2: pass the Geometry"):
+        EpiePlan(patterns, EngineConfig(upsample=2), geometry=_geometry(exp, K_SMALL, 1))

@@ -22,7 +22,12 @@ from icgd_core.analysis import (
     rms_position_bound_A,
     scan_bound,
 )
-from icgd_core.config import EngineConfig
+from icgd_core.config import (
+    EngineConfig,
+    ExperimentConfig,
+    ReconstructionConfig,
+    check_geometry,
+)
 from icgd_core.engine import EngineState, EpiePlan, epie_iteration
 from icgd_core.io import raster_positions
 from icgd_core.physics import Aberrations, detector_pixel_invA, make_probe, real_space_pixel_A
@@ -87,8 +92,13 @@ def test_counts_are_the_engine_forward_model(upsample):
     counts = expected_counts(obj, probe, positions, origin, dx, detector_px=DETECTOR_PX)
     state = EngineState(object=obj, probe=probe, positions_A=positions, object_origin_A=origin,
                         pixel_size_A=dx)
-    plan = EpiePlan(counts, EngineConfig(precision="complex128", noise_model="amplitude",
-                                         upsample=upsample))
+    engine = EngineConfig(precision="complex128", noise_model="amplitude", upsample=upsample)
+    experiment = ExperimentConfig(energy_eV=ENERGY_EV, semiangle_mrad=30.0,
+                                  detector_pixel_invA=PIXEL_INVA, scan_step_A=1.0)
+    geometry = check_geometry(ReconstructionConfig(experiment=experiment, engine=engine),
+                              (DETECTOR_PX, DETECTOR_PX))
+    assert geometry.pixel_size_A == pytest.approx(dx)
+    plan = EpiePlan(counts, engine, geometry=geometry)
     result = epie_iteration(plan, state, rng=np.random.default_rng(0), update_object=False,
                             update_probe=False, position_step=None)
     assert result.error < 1e-24

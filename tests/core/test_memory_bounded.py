@@ -16,7 +16,12 @@ import numpy as np
 import pytest
 from test_io_formats_merlin import write_mib
 
-from icgd_core.config import DataConfig, EngineConfig, ReconstructionConfig
+from icgd_core.config import (
+    DataConfig,
+    EngineConfig,
+    ReconstructionConfig,
+    check_geometry,
+)
 from icgd_core.engine import EpiePlan, initial_state
 from icgd_core.io import Dataset, load_dataset
 from icgd_core.physics import make_probe
@@ -201,8 +206,10 @@ def test_initial_probe_intensity_is_the_whole_stack_mean(small):
     config = _config(sim)
     patterns = np.array(shared.patterns)
     patterns[:7] -= 0.01  # some negative values, counted as zero
-    state = initial_state(patterns, shared.positions_nominal_A, shared.pixel_size_A,
-                          config.experiment, config.data)
+    geometry = check_geometry(config, patterns.shape[-2:])
+    assert geometry.pixel_size_A == pytest.approx(shared.pixel_size_A)
+    state = initial_state(patterns, shared.positions_nominal_A, geometry, config.experiment,
+                          config.data)
     whole = float(np.mean(np.sum(np.maximum(patterns, 0), axis=(1, 2), dtype=np.float64)))
     probe = make_probe(state.window_px, config.experiment.energy_eV,
                        config.experiment.semiangle_mrad, config.experiment.pixel_invA,
