@@ -1,7 +1,10 @@
-"""FFT conventions: orthonormal 2D transforms over the last two axes, via ``scipy.fft``.
+"""The FFT module: every transform of the core goes through it, via ``scipy.fft`` (pocketfft).
 
-Orthonormal scaling keeps Parseval exact (``Σ|ψ|² = Σ|Ψ|²``), so a probe normalised in real space
-carries the same number of electrons as its diffraction pattern.
+The convention is orthonormal 2D transforms over the last two axes, zero frequency at index 0:
+orthonormal scaling keeps Parseval exact (``Σ|ψ|² = Σ|Ψ|²``), so a probe normalised in real
+space carries the same number of electrons as its diffraction pattern. Spectral analyses whose
+thresholds are stated on unnormalised sums (a power spectrum's round-off floor) ask for
+``norm="backward"`` explicitly.
 
 :func:`fft2_inplace` is the engine's transform of small windows, called four times per scan
 position: ``scipy.fft``'s dispatch and argument checks cost about 5–10 µs a call there, as much
@@ -11,11 +14,29 @@ through its compiled binding directly, once an import-time check has shown that 
 """
 
 import os
+from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 import scipy.fft
 
-__all__ = ["default_workers", "fft2", "fft2_inplace", "fftfreq_grid", "ifft2"]
+__all__ = [
+    "Norm",
+    "dctn",
+    "default_workers",
+    "fft2",
+    "fft2_inplace",
+    "fftfreq",
+    "fftfreq_grid",
+    "fftshift",
+    "idctn",
+    "ifft2",
+    "ifftshift",
+]
+
+Norm = Literal["ortho", "backward"]
+"""``ortho`` (the convention) or ``backward`` (unscaled forward, ``1/n`` inverse: NumPy's
+default, for sums stated in those units)."""
 
 _ORTHO = 1
 """pocketfft's normalisation code for ``norm="ortho"`` (both directions)."""
@@ -51,22 +72,51 @@ def default_workers() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
 
 
-def fft2(a: np.ndarray, *, workers: int = 1, out: np.ndarray | None = None) -> np.ndarray:
-    """Orthonormal forward FFT over the last two axes (zero frequency at index 0)."""
-    result = scipy.fft.fft2(a, norm="ortho", workers=workers, overwrite_x=False)
+def fft2(
+    a: np.ndarray,
+    *,
+    s: Sequence[int] | None = None,
+    axes: Sequence[int] = _AXES,
+    norm: Norm = "ortho",
+    workers: int = 1,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """Forward FFT over ``axes`` (default the last two; zero frequency at index 0), zero-padded
+    to ``s`` when given."""
+    result = scipy.fft.fft2(a, s=s, axes=axes, norm=norm, workers=workers, overwrite_x=False)
     if out is None:
         return result
     out[...] = result
     return out
 
 
-def ifft2(a: np.ndarray, *, workers: int = 1, out: np.ndarray | None = None) -> np.ndarray:
-    """Orthonormal inverse FFT over the last two axes."""
-    result = scipy.fft.ifft2(a, norm="ortho", workers=workers, overwrite_x=False)
+def ifft2(
+    a: np.ndarray,
+    *,
+    s: Sequence[int] | None = None,
+    axes: Sequence[int] = _AXES,
+    norm: Norm = "ortho",
+    workers: int = 1,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """Inverse FFT over ``axes`` (default the last two), the inverse of :func:`fft2` with the same
+    ``norm``."""
+    result = scipy.fft.ifft2(a, s=s, axes=axes, norm=norm, workers=workers, overwrite_x=False)
     if out is None:
         return result
     out[...] = result
     return out
+
+
+def dctn(a: np.ndarray, *, axes: Sequence[int] = _AXES) -> np.ndarray:
+    """Orthonormal type-II discrete cosine transform over ``axes``: the spectrum of ``a``
+    mirrored at its edges (no wrap-around jump)."""
+    return scipy.fft.dctn(a, type=2, norm="ortho", axes=axes)
+
+
+def idctn(a: np.ndarray, *, axes: Sequence[int] = _AXES) -> np.ndarray:
+    """The inverse of :func:`dctn`."""
+    return scipy.fft.idctn(a, type=2, norm="ortho", axes=axes)
 
 
 def fft2_inplace(a: np.ndarray, *, forward: bool, workers: int = 1) -> None:
@@ -79,6 +129,23 @@ def fft2_inplace(a: np.ndarray, *, forward: bool, workers: int = 1) -> None:
     out = transform(a, norm="ortho", overwrite_x=True, workers=workers)
     if out is not a and not np.may_share_memory(out, a):  # scipy made a new array: copy back
         a[...] = out
+
+
+def fftfreq(n: int, d: float = 1.0) -> np.ndarray:
+    """Sample frequencies of an ``n``-point transform, in cycles per unit of ``d`` (zero first,
+    then positive, then negative: the order every transform here uses)."""
+    return np.fft.fftfreq(n, d=d)
+
+
+def fftshift(a: np.ndarray, axes: int | tuple[int, ...] = (-2, -1)) -> np.ndarray:
+    """``a`` with the zero frequency moved from index 0 to the centre of ``axes`` (for display
+    and for detector frames, which store it there)."""
+    return np.fft.fftshift(a, axes=axes)
+
+
+def ifftshift(a: np.ndarray, axes: int | tuple[int, ...] = (-2, -1)) -> np.ndarray:
+    """The inverse of :func:`fftshift`: the centre of ``axes`` moved to index 0."""
+    return np.fft.ifftshift(a, axes=axes)
 
 
 def fftfreq_grid(shape: tuple[int, int], spacing: float = 1.0) -> tuple[np.ndarray, np.ndarray]:

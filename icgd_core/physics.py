@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from icgd_core.fft import fftfreq_grid, ifft2
+from icgd_core.fft import fft2, fftfreq, fftfreq_grid, fftshift, ifft2
 
 __all__ = [
     "Aberrations",
@@ -110,7 +110,7 @@ def make_probe(
     radius_px = aperture_radius_px(energy_eV, semiangle_mrad, pixel_invA)
     aperture = np.clip(radius_px - k / pixel_invA + 0.5, 0.0, 1.0)
     spectrum = aperture * np.exp(-1j * _aberration_phase(theta, phi, lam, aberrations))
-    probe = np.fft.fftshift(ifft2(spectrum))
+    probe = fftshift(ifft2(spectrum))
     probe *= np.sqrt(total_intensity / np.sum(np.abs(probe) ** 2))
     return probe.astype(np.complex64)
 
@@ -122,7 +122,7 @@ def shift_ramps(shifts_px: npt.ArrayLike, window_px: int) -> npt.NDArray[np.comp
     Built as the outer product of two 1D ramps, so it costs O(B K²) without transcendental
     calls per pixel.
     """
-    freq = np.fft.fftfreq(window_px)
+    freq = fftfreq(window_px)
     shifts = np.asarray(shifts_px, dtype=np.float64)
     ramp_y = np.exp(-2j * np.pi * shifts[:, 0, None] * freq[None, :]).astype(np.complex64)
     ramp_x = np.exp(-2j * np.pi * shifts[:, 1, None] * freq[None, :]).astype(np.complex64)
@@ -134,7 +134,7 @@ def fourier_shift(a: np.ndarray, shift_px: tuple[float, float]) -> np.ndarray:
     """Periodic sub-pixel shift of a 2D array by ``shift_px`` (y, x) pixels, content moves +."""
     ky, kx = fftfreq_grid(a.shape[-2:])
     ramp = np.exp(-2j * np.pi * (ky * shift_px[0] + kx * shift_px[1]))
-    shifted = np.fft.ifft2(np.fft.fft2(a) * ramp)
+    shifted = ifft2(fft2(a) * ramp)
     if np.isrealobj(a):
         return shifted.real.astype(a.dtype)
     return shifted.astype(a.dtype)

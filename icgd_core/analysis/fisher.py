@@ -34,8 +34,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-import scipy.fft
 from numpy.lib.stride_tricks import sliding_window_view
+
+from icgd_core.fft import fft2, fftfreq, ifft2
 
 __all__ = [
     "AffineBound",
@@ -85,7 +86,7 @@ def _detector_index(window_px: int, detector_px: int | None) -> npt.NDArray[np.i
             f"detector_px: need a whole number of pixels ≤ the {window_px}-px probe window, "
             f"got {detector_px!r}"
         )
-    return np.mod(np.round(np.fft.fftfreq(detector_px) * detector_px).astype(np.intp),
+    return np.mod(np.round(fftfreq(detector_px) * detector_px).astype(np.intp),
                   window_px)
 
 
@@ -141,7 +142,7 @@ def _waves(
 ) -> tuple[_C128, _C128 | None]:
     """``Ψ`` (n, Kw, Kw) and, when asked, ``∂Ψ/∂f`` (n, 2, Kw, Kw) per pixel of shift."""
     k = probe_hat.shape[0]
-    freq = np.fft.fftfreq(k)
+    freq = fftfreq(k)
     ramp_y = np.exp(-2j * np.pi * fractions[:, 0, None] * freq[None, :])[:, :, None]
     ramp_x = np.exp(-2j * np.pi * fractions[:, 1, None] * freq[None, :])[:, None, :]
     shifted = probe_hat[None] * ramp_y * ramp_x  # F[P_f]
@@ -152,8 +153,8 @@ def _waves(
     else:
         stack = shifted[:, None]
     patches = sliding_window_view(obj, (k, k))[starts[:, 0], starts[:, 1]]
-    exit_waves = scipy.fft.ifft2(stack, norm="ortho") * patches[:, None]
-    waves: _C128 = scipy.fft.fft2(exit_waves, norm="ortho")
+    exit_waves = ifft2(stack) * patches[:, None]
+    waves: _C128 = fft2(exit_waves)
     return waves[:, 0], (waves[:, 1:] if derivatives else None)
 
 
@@ -249,7 +250,7 @@ def _detector_waves(
     k = kw if index is None else index.size
     n = positions.shape[0]
     obj = obj.astype(np.complex128, copy=False)
-    probe_hat: _C128 = scipy.fft.fft2(p.astype(np.complex128), norm="ortho")
+    probe_hat: _C128 = fft2(p.astype(np.complex128))
 
     def parts() -> Iterator[_Chunk]:
         for part in _chunks(n, kw):

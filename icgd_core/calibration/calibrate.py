@@ -68,6 +68,7 @@ from icgd_core.calibration.result import (
 from icgd_core.calibration.sign import SignEvidence, epie_sign_trial, resolve_sign, skewness
 from icgd_core.calibration.uncertainty import AffineUncertainty, affine_spread, bootstrap_inverse
 from icgd_core.config import CalibrationConfig, CalibrationMethod, ExperimentConfig
+from icgd_core.fft import fft2, fftfreq, ifft2
 
 __all__ = [
     "CalibrationDiagnostics",
@@ -137,13 +138,13 @@ def _integrate_gradient(grad: np.ndarray) -> np.ndarray:
     ny, nx = gy.shape
     gy_ext = np.block([[gy, gy[:, ::-1]], [-gy[::-1, :], -gy[::-1, ::-1]]])
     gx_ext = np.block([[gx, -gx[:, ::-1]], [gx[::-1, :], -gx[::-1, ::-1]]])
-    ky = np.fft.fftfreq(2 * ny)[:, None]
-    kx = np.fft.fftfreq(2 * nx)[None, :]
+    ky = fftfreq(2 * ny)[:, None]
+    kx = fftfreq(2 * nx)[None, :]
     k2 = ky**2 + kx**2
     k2[0, 0] = 1.0
-    spectrum = (ky * np.fft.fft2(gy_ext) + kx * np.fft.fft2(gx_ext)) / (2j * np.pi * k2)
+    spectrum = (ky * fft2(gy_ext) + kx * fft2(gx_ext)) / (2j * np.pi * k2)
     spectrum[0, 0] = 0.0
-    return np.fft.ifft2(spectrum).real[:ny, :nx]
+    return ifft2(spectrum).real[:ny, :nx]
 
 
 def _curl_ratio(grad: np.ndarray) -> float:

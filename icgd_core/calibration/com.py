@@ -19,6 +19,8 @@ from enum import StrEnum
 
 import numpy as np
 
+from icgd_core.fft import fftfreq
+
 __all__ = ["PatternLayout", "com_maps", "com_shot_noise"]
 
 _CHUNK_ELEMENTS = 2**22  # float64 working set per chunk: 32 MiB (bounded beside the patterns)
@@ -35,7 +37,7 @@ class PatternLayout(StrEnum):
 
 def _frequencies_invA(size: int, pixel_invA: float, layout: PatternLayout) -> np.ndarray:
     if layout is PatternLayout.NUMPY:
-        return np.fft.fftfreq(size, d=1.0 / (size * pixel_invA))
+        return fftfreq(size, d=1.0 / (size * pixel_invA))
     elif layout is PatternLayout.DETECTOR:
         return (np.arange(size) - size // 2) * pixel_invA
     else:

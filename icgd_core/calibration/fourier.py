@@ -35,6 +35,7 @@ import scipy.optimize
 
 from icgd_core.calibration._window import hann_window
 from icgd_core.calibration.jacobian import InverseAffineFit, null_vector
+from icgd_core.fft import fft2, fftfreq
 
 __all__ = [
     "LatticeWaves",
@@ -83,12 +84,13 @@ def find_bragg_peaks(
     c = np.asarray(com, dtype=np.float64)
     ny, nx = c.shape[:2]
     w = hann_window(ny, nx)
-    spectrum = np.fft.fft2(
-        w[..., None] * (c - c.mean(axis=(0, 1))), s=(pad * ny, pad * nx), axes=(0, 1)
+    spectrum = fft2(
+        w[..., None] * (c - c.mean(axis=(0, 1))), s=(pad * ny, pad * nx), axes=(0, 1),
+        norm="backward",
     )
     power = np.sum(np.abs(spectrum) ** 2, axis=-1)
-    qy = np.fft.fftfreq(pad * ny)[:, None]
-    qx = np.fft.fftfreq(pad * nx)[None, :]
+    qy = fftfreq(pad * ny)[:, None]
+    qx = fftfreq(pad * nx)[None, :]
     radius_px = np.sqrt((qy * ny) ** 2 + (qx * nx) ** 2)
     power = np.where(radius_px > min_radius_px, power, 0.0)
     if not power.max() > 0:

@@ -43,6 +43,7 @@ import numpy as np
 import scipy.ndimage
 
 from icgd_core.calibration._window import hann_window, hann_window_gradient
+from icgd_core.fft import fft2, fftfreq, ifft2
 
 __all__ = [
     "InverseAffineFit",
@@ -77,16 +78,16 @@ class InverseAffineFit(NamedTuple):
 def _spectral_gradient(field: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(∂f/∂iy, ∂f/∂ix)`` of a periodic ``(Ny, Nx, ...)`` field (Nyquist term dropped)."""
     ny, nx = field.shape[:2]
-    ky = 2j * np.pi * np.fft.fftfreq(ny)
-    kx = 2j * np.pi * np.fft.fftfreq(nx)
+    ky = 2j * np.pi * fftfreq(ny)
+    kx = 2j * np.pi * fftfreq(nx)
     if ny % 2 == 0:
         ky[ny // 2] = 0.0
     if nx % 2 == 0:
         kx[nx // 2] = 0.0
     extra = (1,) * (field.ndim - 2)
-    spectrum = np.fft.fft2(field, axes=(0, 1))
-    d_dy = np.fft.ifft2(spectrum * ky.reshape(-1, 1, *extra), axes=(0, 1)).real
-    d_dx = np.fft.ifft2(spectrum * kx.reshape(1, -1, *extra), axes=(0, 1)).real
+    spectrum = fft2(field, axes=(0, 1))
+    d_dy = ifft2(spectrum * ky.reshape(-1, 1, *extra), axes=(0, 1)).real
+    d_dx = ifft2(spectrum * kx.reshape(1, -1, *extra), axes=(0, 1)).real
     return d_dy, d_dx
 
 

@@ -17,6 +17,8 @@ from typing import NamedTuple
 import numpy as np
 import scipy.ndimage
 
+from icgd_core.fft import fft2, fftfreq
+
 __all__ = ["BraggCutoff", "bragg_cutoff_invA"]
 
 
@@ -75,9 +77,9 @@ def bragg_cutoff_invA(
     phase = phase - phase.mean()
     ny, nx = phase.shape
     window = np.outer(np.hanning(ny), np.hanning(nx))
-    power = np.abs(np.fft.fft2(phase * window)) ** 2
+    power = np.abs(fft2(phase * window, norm="backward")) ** 2
 
-    fy, fx = np.fft.fftfreq(ny, px), np.fft.fftfreq(nx, px)
+    fy, fx = fftfreq(ny, px), fftfreq(nx, px)
     radius = np.hypot(fy[:, None], fx[None, :])
     pixel_invA = max(1.0 / (ny * px), 1.0 / (nx * px))
     valid = radius >= max(float(k_min_invA), 2.0 * pixel_invA)

@@ -41,6 +41,8 @@ import numpy as np
 import scipy.ndimage
 import scipy.special
 
+from icgd_core.fft import fft2, fftfreq, ifft2
+
 from ._grid import as_scan_shape, as_scan_step_A, check_k_invA, maps_to_shifts, shifts_to_maps
 from .lpf import lpf_maps
 
@@ -117,8 +119,8 @@ def _detect(
     ny, nx = high.shape[-2:]
     my, mx = _PAD * ny, _PAD * nx
     window = np.outer(np.hanning(ny), np.hanning(nx))
-    power = np.sum(np.abs(np.fft.fft2(high * window, s=(my, mx))) ** 2, axis=0)
-    fy, fx = np.fft.fftfreq(my, step[0]), np.fft.fftfreq(mx, step[1])
+    power = np.sum(np.abs(fft2(high * window, s=(my, mx), norm="backward")) ** 2, axis=0)
+    fy, fx = fftfreq(my, step[0]), fftfreq(mx, step[1])
     usable = np.hypot(fy[:, None], fx[None, :]) >= k_cut
     if not np.any(usable):
         return np.zeros((0, 2))
@@ -160,9 +162,9 @@ def _rescale(
     high: np.ndarray, step: tuple[float, float], k_cut: float, threshold: float, floor: float
 ) -> tuple[np.ndarray, np.ndarray]:
     ny, nx = high.shape[-2:]
-    coeffs = np.fft.fft2(high)
+    coeffs = fft2(high, norm="backward")
     power = np.sum(np.abs(coeffs) ** 2, axis=0)
-    fy, fx = np.fft.fftfreq(ny, step[0]), np.fft.fftfreq(nx, step[1])
+    fy, fx = fftfreq(ny, step[0]), fftfreq(nx, step[1])
     usable = np.hypot(fy[:, None], fx[None, :]) >= k_cut
     if not np.any(usable):
         return high.copy(), np.zeros((0, 2))
@@ -175,7 +177,7 @@ def _rescale(
     half = (fy[:, None] > 0) | ((fy[:, None] == 0) & (fx[None, :] > 0))
     iys, ixs = np.nonzero(peak_mask & half)
     peaks = np.column_stack([fy[iys], fx[ixs]]).astype(np.float64).reshape(-1, 2)
-    return np.fft.ifft2(coeffs * factor).real, peaks
+    return ifft2(coeffs * factor, norm="backward").real, peaks
 
 
 def hpf_maps(

@@ -15,7 +15,8 @@ plane) is f': about ``|f'| / (π² k_cut)`` at that edge.
 from __future__ import annotations
 
 import numpy as np
-import scipy.fft
+
+from icgd_core.fft import dctn, idctn
 
 from ._grid import (
     as_scan_shape,
@@ -39,9 +40,9 @@ def _ramps(shape: tuple[int, int]) -> np.ndarray:
 
 
 def _dct_low(maps: np.ndarray, keep: np.ndarray) -> np.ndarray:
-    coeffs = scipy.fft.dctn(maps, type=2, norm="ortho", axes=(-2, -1))
+    coeffs = dctn(maps)
     coeffs *= keep
-    return scipy.fft.idctn(coeffs, type=2, norm="ortho", axes=(-2, -1))
+    return idctn(coeffs)
 
 
 def lpf_maps(

@@ -23,7 +23,7 @@ from icgd_core.config import (
     check_geometry,
 )
 from icgd_core.conventions import COMPLEX, POSITION, REAL
-from icgd_core.fft import fft2
+from icgd_core.fft import fft2, fftshift
 from icgd_core.io.positions import raster_positions
 from icgd_core.physics import (
     Aberrations,
@@ -173,7 +173,7 @@ def diffraction_patterns(
         points = r[:, None, None, :] + grid[None]
         exit_wave = probe[None].astype(np.complex128) * transmission(points, crystal)
         intensity = np.abs(fft2(exit_wave)) ** 2
-        out[start : start + chunk] = np.fft.fftshift(intensity, axes=(-2, -1))
+        out[start : start + chunk] = fftshift(intensity)
     return out
 
 

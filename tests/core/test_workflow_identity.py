@@ -9,8 +9,9 @@ frequencies and the stage-2 remainder discarded; modes ``gd`` and ``none``; iCGD
 error and update curves as float64).
 
 The restructured workflow (engine state, run log and stage-B snapshot) reproduced bit for bit
-the digests of commit 1533f89, before it; these are those of the engine of dd3ccd2, whose
-faster kernels round differently. A deliberate numerical change (engine, constraints,
+the digests of commit 1533f89, before it; the engine of dd3ccd2, whose faster kernels round
+differently, changed them; the one FFT module (``scipy.fft`` for the Bragg search, where
+``numpy.fft`` was) changed only ``k_cut``, by one unit in its last place. A deliberate numerical change (engine, constraints,
 workflow) alters them: rerun ``python tests/core/test_workflow_identity.py`` (it prints the
 table), replace ``_EXPECTED`` in the same commit, and say in its message why they changed.
 """
@@ -58,7 +59,7 @@ _EXPECTED = {
         "history/stage2": "d36fa1ca5a6ee55f",
         "history/stage3": "1df92deef693b33c",
         "history/stage4": "6a34b08bcd841f59",
-        "k_cut": "2c222e2455346840",
+        "k_cut": "3cfac1008fb6fe73",
         "object": "f8f47779b3ee8ef7",
         "object_origin": "cff8f3a2d6d0b04a",
         "positions/calibrated": "ed6d51484808e742",
@@ -77,7 +78,7 @@ _EXPECTED = {
         "history/stage2": "d36fa1ca5a6ee55f",
         "history/stage3": "1df92deef693b33c",
         "history/stage4": "6a34b08bcd841f59",
-        "k_cut": "2c222e2455346840",
+        "k_cut": "3cfac1008fb6fe73",
         "object": "f8f47779b3ee8ef7",
         "object_origin": "cff8f3a2d6d0b04a",
         "positions/calibrated": "ed6d51484808e742",
@@ -134,7 +135,7 @@ _EXPECTED = {
         "history/stage2": "662c72fce50d2081",
         "history/stage3": "5865ad3ebfaf53cd",
         "history/stage4": "97deb12f935b0ee5",
-        "k_cut": "3acd73e41859a9b1",
+        "k_cut": "6b4a17f12a7280a0",
         "object": "2aa7032bc1533ef1",
         "object_origin": "cff8f3a2d6d0b04a",
         "positions/calibrated": "ed6d51484808e742",
@@ -190,7 +191,7 @@ _EXPECTED = {
         "history/stage1": "ed6d51484808e742",
         "history/stage2": "d36fa1ca5a6ee55f",
         "history/stage4": "d36fa1ca5a6ee55f",
-        "k_cut": "2c222e2455346840",
+        "k_cut": "3cfac1008fb6fe73",
         "object": "86597120a383afcd",
         "object_origin": "cff8f3a2d6d0b04a",
         "positions/calibrated": "ed6d51484808e742",
