@@ -9,15 +9,17 @@ import sys
 from pathlib import Path
 
 from worker.store import StoreError
-from worker.supervisor import WorkerSettings, serve
+from worker.supervisor import WorkerSettings, serve, verify_settings
+from worker.verify import VerifySettings
 
-__all__ = ["add_arguments", "main", "run_from_args"]
+__all__ = ["add_arguments", "main", "run_from_args", "settings_from_args"]
 
 _DEFAULT_STORAGE = "icgd-data"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The worker's options (shared with `icgd worker`)."""
+    """The worker's options (shared with `icgd worker`). The value scan's limits default to the
+    variables the service reads for its own probe, so one setting bounds both."""
     defaults = WorkerSettings()
     parser.add_argument(
         "--storage",
@@ -58,6 +60,47 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=defaults.shutdown_grace_s,
         help="seconds the running jobs get to checkpoint on SIGTERM",
     )
+    parser.add_argument(
+        "--scan-cpu-s",
+        type=float,
+        default=os.environ.get("ICGD_PROBE_CPU_S") or None,
+        help="CPU seconds the value scan of one upload may use (default: $ICGD_PROBE_CPU_S, or"
+        " 30 s + 20 s per GiB of its files)",
+    )
+    parser.add_argument(
+        "--scan-memory-bytes",
+        type=int,
+        default=os.environ.get("ICGD_PROBE_MEMORY_BYTES") or None,
+        help="address space of the value scan's process (default: $ICGD_PROBE_MEMORY_BYTES, or"
+        " 2 GiB)",
+    )
+    parser.add_argument(
+        "--scan-wall-s",
+        type=float,
+        default=os.environ.get("ICGD_PROBE_WALL_S") or None,
+        help="wall-clock seconds before a value scan is stopped (default: $ICGD_PROBE_WALL_S, or"
+        " twice its CPU time + 60 s)",
+    )
+
+
+def settings_from_args(args: argparse.Namespace) -> tuple[WorkerSettings, VerifySettings]:
+    """The supervisor's and the value scan's settings from parsed `add_arguments` options;
+    raises ValueError naming a bad one."""
+    settings = WorkerSettings(
+        lease_s=args.lease_s,
+        checkpoint_every=args.checkpoint_every,
+        poll_s=args.poll_s,
+        shutdown_grace_s=args.shutdown_grace_s,
+    )
+    for name in ("scan_cpu_s", "scan_memory_bytes", "scan_wall_s"):
+        value = getattr(args, name)
+        if value is not None and not value > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {value}")
+    verify = verify_settings(
+        settings, cpu_s=args.scan_cpu_s, memory_bytes=args.scan_memory_bytes,
+        wall_s=args.scan_wall_s,
+    )
+    return settings, verify
 
 
 def run_from_args(args: argparse.Namespace) -> int:
@@ -65,14 +108,9 @@ def run_from_args(args: argparse.Namespace) -> int:
     storage = Path(args.storage).resolve()
     url = args.db or f"sqlite:///{(storage / 'icgd.db').as_posix().lstrip('/')}"
     try:
-        settings = WorkerSettings(
-            lease_s=args.lease_s,
-            checkpoint_every=args.checkpoint_every,
-            poll_s=args.poll_s,
-            shutdown_grace_s=args.shutdown_grace_s,
-        )
+        settings, verify = settings_from_args(args)
         storage.mkdir(parents=True, exist_ok=True)
-        return serve(url, storage, args.slots, settings)
+        return serve(url, storage, args.slots, settings, verify)
     except ValueError as exc:
         print(f"icgd worker: {exc}", file=sys.stderr)
         return 2

@@ -46,7 +46,7 @@ from worker.store import ErrorKind, Job, JobStatus, JobStore, StoreError, open_s
 from worker.store.layout import Layout
 from worker.verify import Verifier, VerifySettings
 
-__all__ = ["Supervisor", "WorkerSettings", "describe_exit", "serve"]
+__all__ = ["Supervisor", "WorkerSettings", "describe_exit", "serve", "verify_settings"]
 
 _log = logging.getLogger("icgd.worker")
 
@@ -168,10 +168,7 @@ class Supervisor:
         self._lock = threading.Lock()
         self._claims = 0
         self._stopping = False
-        self._verify = verify or VerifySettings(
-            lease_s=self._settings.lease_s,
-            poll_s=max(self._settings.poll_s, _VERIFY_POLL_MIN_S),
-        )
+        self._verify = verify or verify_settings(self._settings)
 
     @property
     def name(self) -> str:
@@ -413,14 +410,34 @@ class Supervisor:
             self._slots.clear()
 
 
+def verify_settings(
+    settings: WorkerSettings,
+    *,
+    cpu_s: float | None = None,
+    memory_bytes: int | None = None,
+    wall_s: float | None = None,
+) -> VerifySettings:
+    """The value scan's settings of a supervisor run with ``settings``: its lease, its poll
+    interval but at least a quarter second, and the scan child's limits (None: the defaults of
+    :class:`~worker.verify.VerifySettings`)."""
+    return VerifySettings(
+        lease_s=settings.lease_s,
+        poll_s=max(settings.poll_s, _VERIFY_POLL_MIN_S),
+        cpu_s=cpu_s,
+        memory_bytes=memory_bytes,
+        wall_s=wall_s,
+    )
+
+
 def serve(
     store_url: str,
     storage_dir: str | os.PathLike[str],
     slots: int = 1,
     settings: WorkerSettings | None = None,
+    verify: VerifySettings | None = None,
 ) -> int:
     """Run a supervisor until SIGTERM/SIGINT (handlers installed from the main thread)."""
-    supervisor = Supervisor(store_url, storage_dir, slots, settings)
+    supervisor = Supervisor(store_url, storage_dir, slots, settings, verify=verify)
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda _n, _f: supervisor.stop())
