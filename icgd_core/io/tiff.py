@@ -55,7 +55,14 @@ def _refuse(path: str, what: str, fix: str) -> DatasetError:
 
 
 def _check_page(path: str, page: Any, index: int) -> None:
-    """Refuse a page the reader cannot bound: compressed, tiled, several samples per pixel."""
+    """Refuse a page the reader cannot bound: missing (tifffile gives None for a page whose
+    IFD it could not read), compressed, tiled, several samples per pixel."""
+    if page is None:
+        raise _refuse(
+            path,
+            f"TIFF page {index} cannot be read: its image header (IFD) is missing or corrupt",
+            "the file is truncated or corrupt: re-copy or re-upload it",
+        )
     key = page.keyframe  # a TiffFrame shares its tags with its key page
     code = int(key.compression)
     if code != _UNCOMPRESSED:

@@ -114,6 +114,15 @@ def test_imagej_header_declaring_huge_stack_is_refused(tmp_path):
         probe_file(path, DataConfig())
 
 
+def test_a_page_tifffile_could_not_read_is_refused_by_index():
+    """tifffile's series may hold None for a page whose IFD it could not read (its types say
+    so): the reader names the page instead of failing on an attribute of None."""
+    from icgd_core.io.tiff import _check_page
+
+    with pytest.raises(DatasetError, match=r"TIFF page 3 cannot be read: its image header"):
+        _check_page("stack.tif", None, 3)
+
+
 def test_garbage_after_the_signature_is_refused(tmp_path):
     path = tmp_path / "junk.tif"
     path.write_bytes(b"II*\x00" + b"\xff" * 60)
