@@ -16,6 +16,17 @@ __all__ = ["add_arguments", "main", "run_from_args", "settings_from_args"]
 
 _DEFAULT_STORAGE = "icgd-data"
 
+_SCAN_LIMITS: tuple[tuple[str, type, str, str, str], ...] = (
+    ("--scan-cpu-s", float, "ICGD_PROBE_CPU_S", "CPU seconds the value scan of one upload may use",
+     "30 s + 20 s per GiB of its files"),
+    ("--scan-memory-bytes", int, "ICGD_PROBE_MEMORY_BYTES",
+     "address space of the value scan's process", "2 GiB"),
+    ("--scan-wall-s", float, "ICGD_PROBE_WALL_S",
+     "wall-clock seconds before a value scan is stopped", "twice its CPU time + 60 s"),
+)
+"""The value scan's limits: option, type, the service's variable it defaults to, meaning, and
+the default without it."""
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The worker's options (shared with `icgd worker`). The value scan's limits default to the
@@ -60,27 +71,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=defaults.shutdown_grace_s,
         help="seconds the running jobs get to checkpoint on SIGTERM",
     )
-    parser.add_argument(
-        "--scan-cpu-s",
-        type=float,
-        default=os.environ.get("ICGD_PROBE_CPU_S") or None,
-        help="CPU seconds the value scan of one upload may use (default: $ICGD_PROBE_CPU_S, or"
-        " 30 s + 20 s per GiB of its files)",
-    )
-    parser.add_argument(
-        "--scan-memory-bytes",
-        type=int,
-        default=os.environ.get("ICGD_PROBE_MEMORY_BYTES") or None,
-        help="address space of the value scan's process (default: $ICGD_PROBE_MEMORY_BYTES, or"
-        " 2 GiB)",
-    )
-    parser.add_argument(
-        "--scan-wall-s",
-        type=float,
-        default=os.environ.get("ICGD_PROBE_WALL_S") or None,
-        help="wall-clock seconds before a value scan is stopped (default: $ICGD_PROBE_WALL_S, or"
-        " twice its CPU time + 60 s)",
-    )
+    for option, kind, variable, meaning, fallback in _SCAN_LIMITS:
+        parser.add_argument(
+            option,
+            type=kind,
+            default=os.environ.get(variable) or None,
+            help=f"{meaning} (default: ${variable}, or {fallback})",
+        )
 
 
 def settings_from_args(args: argparse.Namespace) -> tuple[WorkerSettings, VerifySettings]:
