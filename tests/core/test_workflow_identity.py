@@ -11,9 +11,10 @@ error and update curves as float64).
 The restructured workflow (engine state, run log and stage-B snapshot) reproduced bit for bit
 the digests of commit 1533f89, before it; the engine of dd3ccd2, whose faster kernels round
 differently, changed them; the one FFT module (``scipy.fft`` for the Bragg search, where
-``numpy.fft`` was) changed only ``k_cut``, by one unit in its last place. A deliberate numerical change (engine, constraints,
-workflow) alters them: rerun ``python tests/core/test_workflow_identity.py`` (it prints the
-table), replace ``_EXPECTED`` in the same commit, and say in its message why they changed.
+``numpy.fft`` was) changed only ``k_cut``, by one unit in its last place. A deliberate
+numerical change (engine, constraints, workflow) alters them: rerun ``python
+tests/core/test_workflow_identity.py`` (it prints the table), replace ``_EXPECTED`` in the same
+commit, and say in its message why they changed.
 """
 
 import hashlib
