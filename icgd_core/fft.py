@@ -13,9 +13,10 @@ through its compiled binding directly, once an import-time check has shown that 
 ``scipy.fft.fft2``'s result in place; otherwise it goes through ``scipy.fft``.
 """
 
+import importlib
 import os
 from collections.abc import Sequence
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import scipy.fft
@@ -26,6 +27,7 @@ __all__ = [
     "default_workers",
     "fft2",
     "fft2_inplace",
+    "fft2_xp",
     "fftfreq",
     "fftfreq_grid",
     "fftshift",
@@ -129,6 +131,22 @@ def fft2_inplace(a: np.ndarray, *, forward: bool, workers: int = 1) -> None:
     out = transform(a, norm="ortho", overwrite_x=True, workers=workers)
     if out is not a and not np.may_share_memory(out, a):  # scipy made a new array: copy back
         a[...] = out
+
+
+def fft2_xp(a: Any, *, forward: bool, workers: int = 1) -> Any:
+    """Orthonormal 2D FFT (``forward``) or inverse of the last two axes of a complex NumPy or
+    CuPy array, the device-aware batched transform of the simultaneous engine.
+
+    Returns the result: ``a`` itself for NumPy (:func:`fft2_inplace`); for CuPy (any other
+    array type) the result of ``cupyx.scipy.fft``, which may reuse ``a``'s memory
+    (``overwrite_x``), so ``a`` is not to be read afterwards. ``workers`` applies to NumPy.
+    """
+    if isinstance(a, np.ndarray):
+        fft2_inplace(a, forward=forward, workers=workers)
+        return a
+    device_fft = importlib.import_module("cupyx.scipy.fft")
+    transform = device_fft.fft2 if forward else device_fft.ifft2
+    return transform(a, axes=_AXES, norm="ortho", overwrite_x=True)
 
 
 def fftfreq(n: int, d: float = 1.0) -> np.ndarray:

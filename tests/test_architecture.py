@@ -85,3 +85,30 @@ def test_client_imports_light(module):
         [sys.executable, "-c", code, module], capture_output=True, text=True, check=True
     )
     assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def _fft_uses(path: Path) -> list[str]:
+    """Where a module reaches an FFT library itself: imports of ``numpy.fft``/``scipy.fft``
+    and attribute chains ``np.fft.…``/``numpy.fft.…``/``scipy.fft.…`` (docstrings excepted)."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            found += [a.name for a in node.names if a.name in ("numpy.fft", "scipy.fft")]
+        elif isinstance(node, ast.ImportFrom) and node.module in ("numpy.fft", "scipy.fft"):
+            found.append(f"from {node.module} import …")
+        elif (isinstance(node, ast.Attribute) and node.attr == "fft"
+              and isinstance(node.value, ast.Name) and node.value.id in ("np", "numpy", "scipy")):
+            found.append(f"{node.value.id}.fft (line {node.lineno})")
+    return found
+
+
+def test_every_transform_of_the_core_goes_through_its_fft_module():
+    """One FFT module (``icgd_core.fft``): one library, one convention, one place to change."""
+    home = ROOT / "icgd_core" / "fft.py"
+    bad = {
+        str(path.relative_to(ROOT)): uses
+        for path in (ROOT / "icgd_core").rglob("*.py")
+        if path != home and (uses := _fft_uses(path))
+    }
+    assert not bad, f"FFT library used outside icgd_core/fft.py: {bad}"
+    assert _fft_uses(home), "the check finds nothing even in the FFT module itself"

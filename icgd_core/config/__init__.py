@@ -17,6 +17,7 @@ from icgd_core.config.engine import (
     EngineConfig,
     NoiseModel,
     Precision,
+    UpdateMode,
     Upsample,
 )
 from icgd_core.config.experiment import AberrationsConfig, ExperimentConfig
@@ -70,6 +71,7 @@ __all__ = [
     "ReconstructionConfig",
     "ScheduleConfig",
     "Stage2Remainder",
+    "UpdateMode",
     "Upsample",
     "check_geometry",
     "example_config",

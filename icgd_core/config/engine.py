@@ -14,6 +14,7 @@ __all__ = [
     "EngineConfig",
     "NoiseModel",
     "Precision",
+    "UpdateMode",
     "Upsample",
 ]
 
@@ -45,6 +46,18 @@ class NoiseModel(StrEnum):
     the truth for counted data, where ``√I`` of sparse dark-field counts is biased."""
 
 
+class UpdateMode(StrEnum):
+    """How a pass applies the object and probe updates of its positions."""
+
+    SEQUENTIAL = "sequential"
+    """ePIE: each position meets the object and probe that every earlier one left (batches of
+    windows that do not overlap, an exact regrouping of that order)."""
+    SIMULTANEOUS = "simultaneous"
+    """Large batches whose windows may overlap: each batch's updates are summed and
+    normalised by the summed illumination (the mini-batch update of LSQ-ML, Odstrčil et al.
+    2018); fills a GPU."""
+
+
 class Upsample(StrEnum):
     """``engine.upsample`` chosen from the data (an integer fixes it instead)."""
 
@@ -71,7 +84,14 @@ class EngineConfig(_Strict):
     probe_update_start: Annotated[int, Field(ge=0)] = 1
     """First iteration at which the probe is updated."""
     batch_size: Annotated[int, Field(ge=1, le=65536)] | None = None
-    """Largest batch of non-overlapping positions processed at once; none = as large as possible."""
+    """Largest batch of positions processed at once; [1, 65536]; none = as large as the work
+    buffers allow: ``sequential`` 2²⁰ window pixels (256 windows of 64²), ``simultaneous`` on
+    the CPU 2¹⁷ (32 windows of 64², cache-sized: the fastest per pass), on a GPU 2²⁸ (all
+    16384 positions of a 128² scan at 128²). With ``update = sequential`` a batch holds
+    positions whose windows do not overlap (the result is the same for any size); with
+    ``simultaneous`` it is the mini-batch, whose windows may overlap: smaller batches update
+    object and probe more often per pass (faster convergence per iteration), larger ones fill
+    a device."""
     precision: Precision = Precision.SINGLE
     """Precision of object, probe and wave arrays."""
     noise_model: NoiseModel = NoiseModel.AUTO
@@ -92,7 +112,20 @@ class EngineConfig(_Strict):
     pattern. The memory check assumes 2 for ``auto``. An integer fixes it; [1, 4]; costs
     about ``upsample²`` in time."""
     device: Device = Device.CPU
-    """``cpu`` (NumPy/SciPy) or ``gpu`` (needs the ``gpu`` extra)."""
+    """``cpu`` (NumPy/SciPy) or ``gpu`` (CuPy on a CUDA device: the ``gpu`` extra, ``pip
+    install 'icgd[gpu]'``; runs ``update = simultaneous`` only). A plan for ``gpu`` without
+    CuPy or a device is refused, naming this field."""
+    update: UpdateMode = UpdateMode.SEQUENTIAL
+    """``sequential`` (ePIE, the reference: every position meets the estimates the previous
+    one left; CPU only) or ``simultaneous`` (mini-batches of ``batch_size`` positions in
+    random order, windows may overlap: per batch ``O += α Σ conj(P_i) χ_i / ((1 − γ) Σ|P_i|²
+    + γ max Σ|P_i|²)`` and ``P += β Σ S₋f[conj(O_i) χ_i] / ((1 − γ) Σ|O_i|² + γ max
+    Σ|O_i|²)``, γ = 0.1, the rPIE-regularised mini-batch update of LSQ-ML, Odstrčil et al.,
+    Opt. Express 26 (2018) 3108; the GD position sums are those of ``sequential`` for the
+    estimates each batch starts from). ``simultaneous`` is the GPU engine; on the CPU it runs
+    the same code through NumPy (there 1.1–1.4 × the sequential pass's time). On a 16 × 16
+    noise-free simulation with 0.4 px position errors, 60 passes leave 0.014–0.029 px with
+    batches of 16 to all 256 positions, against 0.027 px sequential."""
     workers: Annotated[int, Field(ge=1, le=256)] | None = None
     """FFT threads; none = every core this process may use."""
 

@@ -1,5 +1,12 @@
-"""The batched ePIE engine with the conventional GD position update (DESIGN.md §4.1–4.2)."""
+"""The batched ePIE engine with the conventional GD position update (DESIGN.md §4.1–4.2).
 
+Two update modes (``engine.update``): ``sequential`` (ePIE, CPU) and ``simultaneous``
+(mini-batches, one code for NumPy and CuPy through the array-module dispatch of
+:mod:`.arrays`; ``engine.device = "gpu"``).
+"""
+
+from ._simultaneous import REGULARISATION
+from .arrays import GPU_EXTRA, ArrayModule, array_module, gpu_unavailable_reason
 from .batches import make_batches, windows_disjoint
 from .epie import EpiePlan, IterationResult, epie_iteration
 from .gradient import gd_step, gradient_terms
@@ -9,13 +16,17 @@ from .state import EngineState, ensure_margin, initial_object, initial_state
 from .upsampling import UpsampleDecision, beyond_edge_counts, choose_upsample
 
 __all__ = [
+    "GPU_EXTRA",
     "HALO_PX",
+    "REGULARISATION",
+    "ArrayModule",
     "EngineState",
     "EpiePlan",
     "IterationResult",
     "ObjectGrid",
     "UpsampleDecision",
     "Windows",
+    "array_module",
     "beyond_edge_counts",
     "check_inside",
     "choose_upsample",
@@ -23,6 +34,7 @@ __all__ = [
     "epie_iteration",
     "fourier_error",
     "gd_step",
+    "gpu_unavailable_reason",
     "gradient_terms",
     "initial_object",
     "initial_state",

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from icgd_core.fft import fft2_inplace
+from icgd_core.fft import fft2_inplace, fftfreq
 
 from .gradient import gradient_terms
 from .grid import HALO_PX
@@ -41,7 +41,7 @@ def _ramps(fractions: np.ndarray, window_px: int, dtype) -> tuple[np.ndarray, np
 
     Their outer product is :func:`icgd_core.physics.shift_ramps`.
     """
-    freq = np.fft.fftfreq(window_px)
+    freq = fftfreq(window_px)
     phase = -2j * np.pi * fractions[:, :, None] * freq[None, None, :]
     ramps = np.exp(phase).astype(dtype)
     return np.ascontiguousarray(ramps[:, 0]), np.ascontiguousarray(ramps[:, 1])

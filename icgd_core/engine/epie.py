@@ -22,10 +22,15 @@ frequencies only and leaves the rest of ``Ψ`` as the model has it. Error:
 Cost: four FFTs per position (exit wave there and back, shifted probe, probe update), three
 without probe update; the kernels and what they save are in :mod:`._pass`.
 
-Positions are processed in batches whose windows (with the one-pixel halo of the GD object
-gradient) do not overlap (:mod:`.batches`), so a batch's object update equals the sequential
-one. The probe is updated once per batch: a dense scan, whose windows all overlap, runs one
-position per batch, each position meeting the object and probe that every earlier one left.
+With ``engine.update = sequential`` (the default) positions are processed in batches whose
+windows (with the one-pixel halo of the GD object gradient) do not overlap (:mod:`.batches`),
+so a batch's object update equals the sequential one. The probe is updated once per batch: a
+dense scan, whose windows all overlap, runs one position per batch, each position meeting the
+object and probe that every earlier one left. With ``simultaneous`` the batches are random
+mini-batches whose windows may overlap and whose summed updates are normalised by the summed
+illumination (:mod:`._simultaneous`): one implementation on the plan's array module
+(:mod:`.arrays`), NumPy on the CPU or CuPy for ``engine.device = "gpu"``; the state crosses to
+the device and back once per pass.
 """
 
 from collections.abc import Sequence
@@ -36,18 +41,20 @@ import numpy as np
 
 from icgd_core.config import (
     ConfigError,
-    Device,
     EngineConfig,
     Geometry,
     NoiseModel,
     PositionsConfig,
     Precision,
+    UpdateMode,
     Upsample,
 )
-from icgd_core.fft import default_workers
+from icgd_core.fft import default_workers, fftfreq
 
 from ._pass import EpiePass
+from ._simultaneous import SimultaneousPass, simultaneous_batches
 from ._workspace import Workspace
+from .arrays import ArrayModule, array_module
 from .batches import make_batches, windows_disjoint
 from .gradient import gd_step
 from .grid import HALO_PX, check_inside, windows
@@ -58,6 +65,16 @@ __all__ = ["EpiePlan", "IterationResult", "epie_iteration"]
 
 _BUFFER_ELEMENTS = 1 << 20
 """Largest batch, in window pixels (B·K²): about 80 MiB of complex64 work buffers in all."""
+
+_SIMULTANEOUS_CPU_ELEMENTS = 1 << 17
+"""Default simultaneous batch on the CPU, in window pixels (32 windows of 64², 8 of 128²): its
+batch arrays stay in cache, fastest per iteration on 2 cores (64² windows: 0.19 s per pass
+at 16–64 windows, 0.31 s at 256; 128²: 3.4 s at 8, 5.7 s at 64)."""
+
+_DEVICE_BUFFER_ELEMENTS = 1 << 28
+"""Largest batch on a GPU, in window pixels (all 16384 windows of 128² of a 128² scan): 2 GiB
+per complex64 batch array; some ten such arrays live at the simultaneous kernel's peak, an
+estimate of 20 GiB of device memory (not yet measured on a device)."""
 
 _CHUNK_PATTERNS = 256
 """Patterns checked and converted at a time when a plan is built."""
@@ -87,6 +104,25 @@ def _plan_upsample(config: EngineConfig, geometry: Geometry | None, detector_px:
             f"(the plan's window is the geometry's, here {factor} × the detector)"
         )
     return factor
+
+
+def _plan_arrays(config: EngineConfig) -> ArrayModule:
+    """The device's array module; ``gpu`` runs the simultaneous update only."""
+    arrays = array_module(config.device)
+    if config.update is UpdateMode.SEQUENTIAL:
+        if not arrays.on_host:
+            raise ConfigError(
+                "engine.update = 'sequential' runs on the CPU only (one position at a time "
+                "cannot fill a GPU); set engine.update to 'simultaneous' for engine.device = "
+                "'gpu'",
+                field="engine.update",
+            )
+    elif config.update is UpdateMode.SIMULTANEOUS:
+        pass
+    else:
+        raise ConfigError(f"engine.update: unknown mode {config.update!r}",
+                          field="engine.update")
+    return arrays
 
 
 def _resolve_noise_model(model: NoiseModel, counted: bool) -> NoiseModel:
@@ -132,17 +168,9 @@ class EpiePlan:
 
     def __init__(self, patterns: np.ndarray, config: EngineConfig, *,
                  geometry: Geometry | None = None, overwrite: bool = False):
-        if config.device is Device.CPU:
-            pass
-        elif config.device is Device.GPU:
-            raise ConfigError(
-                "engine.device: the GPU engine is not part of this build; set engine.device "
-                "to 'cpu'",
-                field="engine.device",
-            )
-        else:
-            raise ConfigError(f"engine.device: unknown device {config.device!r}",
-                              field="engine.device")
+        self.arrays = _plan_arrays(config)
+        """The device's array module (:mod:`.arrays`): NumPy, or CuPy for ``gpu``."""
+        self.update = config.update
         self.complex_dtype: np.dtype[Any]
         self.real_dtype: np.dtype[Any]
         if config.precision is Precision.SINGLE:
@@ -210,12 +238,20 @@ class EpiePlan:
         k = detector * self.upsample
         # Index of each detector frequency (in the amplitudes' FFT order) in the model window.
         self.measured_index = np.mod(
-            np.round(np.fft.fftfreq(detector) * detector).astype(np.intp), k
+            np.round(fftfreq(detector) * detector).astype(np.intp), k
         )
-        self.max_batch = max(1, _BUFFER_ELEMENTS // (k * k))
+        if not self.arrays.on_host:
+            budget = _DEVICE_BUFFER_ELEMENTS
+        elif self.update is UpdateMode.SIMULTANEOUS:
+            budget = _SIMULTANEOUS_CPU_ELEMENTS
+        else:
+            budget = _BUFFER_ELEMENTS
+        self.max_batch = max(1, budget // (k * k))
         if config.batch_size is not None:
             self.max_batch = min(self.max_batch, int(config.batch_size))
         self._workspace: Workspace | None = None
+        self.device_amplitudes = self.arrays.to_device(amplitudes)
+        """The amplitudes on the plan's device (``amplitudes`` itself on the CPU)."""
 
     @property
     def detector_px(self) -> int:
@@ -260,14 +296,17 @@ class EpiePlan:
         return self._workspace
 
 
-def _check_batches(batches: Sequence[np.ndarray], starts: np.ndarray, separation: int):
+def _check_batches(batches: Sequence[np.ndarray], starts: np.ndarray, separation: int | None):
+    """``batches`` as int64 index arrays: every position once and, with a ``separation``
+    (sequential update), no two windows of one batch closer than that."""
     order = np.concatenate([np.asarray(b, dtype=np.int64).ravel() for b in batches])
     n = starts.shape[0]
     if order.size != n or not np.array_equal(np.sort(order), np.arange(n)):
         raise ValueError(f"batches: need every position index 0..{n - 1} exactly once")
-    for i, b in enumerate(batches):
-        if not windows_disjoint(starts[np.asarray(b)], separation):
-            raise ValueError(f"batches[{i}]: holds positions whose object windows overlap")
+    if separation is not None:
+        for i, b in enumerate(batches):
+            if not windows_disjoint(starts[np.asarray(b)], separation):
+                raise ValueError(f"batches[{i}]: holds positions whose object windows overlap")
     return tuple(np.asarray(b, dtype=np.int64).ravel() for b in batches)
 
 
@@ -285,8 +324,9 @@ def epie_iteration(
 
     ``rng`` orders the batches. ``position_step``: compute the raw EQ5 shift of every position
     (returned in ``shifts_A``; positions in the returned state are those of ``state``); none
-    skips it. ``batches``: process exactly these index arrays in this order instead (each
-    batch's windows must not overlap), e.g. one position per batch for a sequential pass.
+    skips it. ``batches``: process exactly these index arrays in this order instead (with
+    ``engine.update = sequential`` each batch's windows must not overlap, e.g. one position
+    per batch for a sequential pass; with ``simultaneous`` they may).
     """
     k = plan.window_px
     if state.window_px != k:
@@ -300,14 +340,25 @@ def epie_iteration(
         )
     win = windows(state.positions_A, state.object_origin_A, state.pixel_size_A, k)
     check_inside(win.starts, state.object.shape, k)
-    separation = k + HALO_PX
-    if batches is None:
-        batches = make_batches(win.starts, separation, rng, max_batch=plan.max_batch)
+    gd = position_step is not None
+    work: EpiePass | SimultaneousPass
+    if plan.update is UpdateMode.SEQUENTIAL:
+        separation = k + HALO_PX
+        if batches is None:
+            batches = make_batches(win.starts, separation, rng, max_batch=plan.max_batch)
+        else:
+            batches = _check_batches(batches, win.starts, separation)
+        work = EpiePass(plan, state, win, max(b.size for b in batches),
+                        update_object=update_object, update_probe=update_probe, gd=gd)
+    elif plan.update is UpdateMode.SIMULTANEOUS:
+        if batches is None:
+            batches = simultaneous_batches(n, plan.max_batch, rng)
+        else:
+            batches = _check_batches(batches, win.starts, None)
+        work = SimultaneousPass(plan, state, win, update_object=update_object,
+                                update_probe=update_probe, gd=gd)
     else:
-        batches = _check_batches(batches, win.starts, separation)
-    work = EpiePass(plan, state, win, max(b.size for b in batches),
-                    update_object=update_object, update_probe=update_probe,
-                    gd=position_step is not None)
+        raise ConfigError(f"engine.update: unknown mode {plan.update!r}", field="engine.update")
     work.run(batches)
     obj, probe, residual_sum, num, den = work.finish()
     new_state = EngineState(
@@ -318,7 +369,7 @@ def epie_iteration(
         pixel_size_A=state.pixel_size_A,
     )
     shifts = None
-    if position_step is not None:
+    if position_step is not None and num is not None and den is not None:  # both with GD
         shifts = gd_step(num, den, position_step) * state.pixel_size_A
     return IterationResult(
         state=new_state, error=residual_sum / plan.total_intensity, shifts_A=shifts,

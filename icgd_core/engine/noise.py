@@ -11,6 +11,8 @@ on simulated MoS2 at 9·10⁴ electrons per position the positions expand by 3 %
 first order, and ``ε`` keeps it finite where the model is dark.
 """
 
+from typing import Any
+
 import numpy as np
 
 from icgd_core.config import NoiseModel
@@ -30,23 +32,25 @@ def modulus_factor(
     model: NoiseModel,
     modulus_floor: float,
     intensity_floor: float,
+    xp: Any = np,
 ) -> None:
     """Turn ``residual`` (``√I − |Ψ|`` on entry) into the factor ``f``, in place.
 
     ``amplitude`` is ``√I``; ``modulus`` (``|Ψ|``) is used as a work buffer and overwritten.
     ``modulus_floor`` guards the amplitude division; ``intensity_floor`` is the ``poisson`` ε
-    in the data's intensity units.
+    in the data's intensity units. ``xp``: the arrays' module (NumPy or CuPy,
+    :mod:`.arrays`).
     """
     if model is NoiseModel.AMPLITUDE:
-        np.maximum(modulus, modulus_floor, out=modulus)
-        np.divide(residual, modulus, out=residual)
+        xp.maximum(modulus, modulus_floor, out=modulus)
+        xp.divide(residual, modulus, out=residual)
     elif model is NoiseModel.POISSON:
-        np.add(modulus, amplitude, out=modulus)
+        xp.add(modulus, amplitude, out=modulus)
         residual *= modulus  # I − |Ψ|²
         modulus -= amplitude
-        np.square(modulus, out=modulus)
+        xp.square(modulus, out=modulus)
         modulus *= 2
         modulus += intensity_floor
-        np.divide(residual, modulus, out=residual)
+        xp.divide(residual, modulus, out=residual)
     else:
         raise ValueError(f"unknown noise model {model!r}; use a member of NoiseModel")

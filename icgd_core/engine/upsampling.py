@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from icgd_core.config import UPSAMPLE_AUTO_MAX, UPSAMPLE_AUTO_THRESHOLD, Upsample
+from icgd_core.fft import fftfreq
 
 __all__ = ["NOISE_FREE_MIN_FRACTION", "UpsampleDecision", "beyond_edge_counts", "choose_upsample"]
 
@@ -97,7 +98,7 @@ def beyond_edge_counts(mean_pattern: np.ndarray, bright_field_radius_px: float,
     edge = k / 2
     width = max(2, k // 4)
     inner = max(edge - width, min(edge - 2, float(bright_field_radius_px) + 1.0))
-    freq = np.fft.fftfreq(k) * k
+    freq = fftfreq(k) * k
     radius = np.hypot(freq[:, None], freq[None, :])
     rings = np.floor(radius).astype(np.int64)
     first, last = int(np.ceil(inner)), int(np.floor(edge)) - 1
@@ -112,7 +113,7 @@ def beyond_edge_counts(mean_pattern: np.ndarray, bright_field_radius_px: float,
         return 0.0
     slope, intercept = _fit_fall_off(radii, np.asarray(level))
     wide = factor * k
-    wide_freq = np.fft.fftfreq(wide) * wide
+    wide_freq = fftfreq(wide) * wide
     outside = (wide_freq < -(k // 2)) | (wide_freq > k - k // 2 - 1)  # not a detector frequency
     added = outside[:, None] | outside[None, :]  # the pixels the wide window adds
     wide_r = np.hypot(wide_freq[:, None], wide_freq[None, :])[added]

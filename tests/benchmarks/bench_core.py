@@ -11,21 +11,30 @@ position with the probe update (:mod:`icgd_core.engine._pass`), so 2 is the leas
 single thread can reach. The last lines are ``ratio_to_fft_floor=<worst ratio>`` and
 ``ratio_to_scipy_fft_floor=<worst ratio>``. ``--upsample U`` runs the same detector data on
 the ``engine.upsample = U`` model (windows of ``U`` × the detector, floor of the same windows).
+
+``--update simultaneous`` times the mini-batch update (``engine.update``) on the same cases
+against the same floor (the sequential engine's batches on the CPU); ``--batch-size B`` sets
+``engine.batch_size``. ``--device gpu`` runs it on CuPy (the floor stays the CPU's, so the
+ratio is the speed-up's inverse; the device's own two-FFT floor at the simultaneous batch size
+is printed beside it); without CuPy or a CUDA device it prints one line saying so and exits 0.
 """
 
 import argparse
 import resource
 import statistics
+import sys
 import time
 
 import numpy as np
 import scipy.fft
 
 from icgd_core.config import (
+    Device,
     EngineConfig,
     ExperimentConfig,
     PositionsConfig,
     ReconstructionConfig,
+    UpdateMode,
     check_geometry,
 )
 from icgd_core.engine import (
@@ -33,6 +42,7 @@ from icgd_core.engine import (
     EngineState,
     EpiePlan,
     epie_iteration,
+    gpu_unavailable_reason,
     initial_object,
     make_batches,
     object_grid,
@@ -130,11 +140,43 @@ def _time_floor(plan, state, seed: int, *, entry: str) -> tuple[float, float]:
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
+def _time_device_floor(plan, repeats: int) -> float:
+    """Median seconds of two orthonormal FFTs per position on the plan's device, in batches
+    of the plan's simultaneous batch size (the device's own floor)."""
+    arrays = plan.arrays
+    k, n = plan.window_px, plan.n_positions
+    size = min(n, plan.max_batch)
+    buffer = arrays.to_device(np.ones((size, k, k), plan.complex_dtype), copy=True)
+    times = []
+    for _ in range(repeats + 1):  # the first is a warm-up (FFT plans)
+        arrays.synchronize()
+        wall = time.perf_counter()
+        for first in range(0, n, size):
+            view = buffer[: min(size, n - first)]
+            view = arrays.fft2(view, forward=True)
+            arrays.fft2(view, forward=False)
+        arrays.synchronize()
+        times.append(time.perf_counter() - wall)
+    return statistics.median(times[1:])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3, help="timed iterations per case")
     parser.add_argument("--upsample", type=int, default=1, help="engine.upsample")
+    parser.add_argument("--update", choices=[m.value for m in UpdateMode],
+                        default=UpdateMode.SEQUENTIAL.value, help="engine.update")
+    parser.add_argument("--device", choices=[d.value for d in Device], default=Device.CPU.value,
+                        help="engine.device (gpu implies --update simultaneous)")
+    parser.add_argument("--batch-size", type=int, default=None, help="engine.batch_size")
     args = parser.parse_args()
+    device, update = Device(args.device), UpdateMode(args.update)
+    if device is Device.GPU:
+        reason = gpu_unavailable_reason()
+        if reason is not None:
+            print(f"--device gpu: no GPU engine here ({reason}); nothing timed")
+            sys.exit(0)
+        update = UpdateMode.SIMULTANEOUS
     worst = worst_scipy = 0.0
     for name, scan, k in CASES:
         patterns, state = _dataset(scan, k, np.random.default_rng(0))
@@ -144,22 +186,34 @@ def main() -> None:
                                       detector_pixel_mrad=DETECTOR_PIXEL_MRAD, scan_step_A=STEP_A)
         geometry = check_geometry(ReconstructionConfig(experiment=experiment, engine=engine),
                                   (k, k))
-        plan = EpiePlan(patterns, engine, geometry=geometry)
+        floor_plan = EpiePlan(patterns, engine, geometry=geometry)  # the floor's batches
+        plan = floor_plan
+        if update is not UpdateMode.SEQUENTIAL or args.batch_size is not None:
+            timed = engine.model_copy(update={"update": update, "device": device,
+                                              "batch_size": args.batch_size})
+            plan = EpiePlan(patterns, timed, geometry=geometry)
         state = _upsampled(state, args.upsample)
         del patterns
         _time_iteration(plan, state, 0)  # warm-up: buffers, FFT plans
-        _time_floor(plan, state, 0, entry="engine")
-        _time_floor(plan, state, 0, entry="scipy")
+        _time_floor(floor_plan, state, 0, entry="engine")
+        _time_floor(floor_plan, state, 0, entry="scipy")
         iteration, floor, floor_scipy = [], [], []
         for r in range(args.repeats):  # interleaved, so all see the same machine load
             iteration.append(_time_iteration(plan, state, r))
-            floor.append(_time_floor(plan, state, r, entry="engine"))
-            floor_scipy.append(_time_floor(plan, state, r, entry="scipy"))
+            floor.append(_time_floor(floor_plan, state, r, entry="engine"))
+            floor_scipy.append(_time_floor(floor_plan, state, r, entry="scipy"))
         t_it, cpu_it = (statistics.median(t) for t in zip(*iteration, strict=True))
         t_floor, cpu_floor = (statistics.median(t) for t in zip(*floor, strict=True))
         t_scipy = statistics.median(t for t, _ in floor_scipy)
         ratio, ratio_scipy = t_it / t_floor, t_it / t_scipy
         worst, worst_scipy = max(worst, ratio), max(worst_scipy, ratio_scipy)
+        if update is not UpdateMode.SEQUENTIAL:
+            print(f"{name}: update {update.value} on {plan.arrays.name}, batches of up to "
+                  f"{min(n, plan.max_batch)} positions", end="")
+            if device is Device.GPU:
+                t_device = _time_device_floor(plan, args.repeats)
+                print(f", device FFT floor {t_device:.4f} s, ratio {t_it / t_device:.2f}", end="")
+            print()
         print(
             f"{name} (upsample {args.upsample}, windows {plan.window_px}^2): {n} positions, "
             f"{t_it:.3f} s/iteration ({t_it / n * 1e6:.1f} µs/position), "

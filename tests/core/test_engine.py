@@ -28,6 +28,7 @@ from icgd_core.engine import (
     epie_iteration,
     fourier_error,
     gd_step,
+    gpu_unavailable_reason,
     initial_state,
     make_batches,
     object_grid,
@@ -513,8 +514,9 @@ def test_plan_rejects_bad_patterns(patterns, match):
         EpiePlan(patterns, EngineConfig())
 
 
+@pytest.mark.skipif(gpu_unavailable_reason() is None, reason="CuPy and a CUDA device are present")
 def test_gpu_device_is_refused_with_the_fix():
-    with pytest.raises(ConfigError, match=r"engine\.device"):
+    with pytest.raises(ConfigError, match=r"engine\.device.*pip install 'icgd\[gpu\]'"):
         EpiePlan(np.ones((2, 8, 8)), EngineConfig(device=Device.GPU))
 
 

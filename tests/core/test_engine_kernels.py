@@ -9,7 +9,14 @@ import scipy.fft
 from test_engine import _reference_pass, _sparse_problem
 
 from icgd_core.config import ConfigError, Device, EngineConfig, PositionsConfig
-from icgd_core.engine import HALO_PX, EpiePlan, epie_iteration, make_batches, windows
+from icgd_core.engine import (
+    HALO_PX,
+    EpiePlan,
+    epie_iteration,
+    gpu_unavailable_reason,
+    make_batches,
+    windows,
+)
 from icgd_core.fft import fft2_inplace
 
 
@@ -90,7 +97,10 @@ def test_fixed_probe_blocks_equal_batches_of_one_made_each(sparse):
 
 
 def test_engine_config_errors_name_their_field(sparse):
+    """The GPU refused where it cannot run (engine.device), and where it can, the sequential
+    update it does not run (engine.update)."""
     patterns, _, _ = sparse
-    with pytest.raises(ConfigError, match=r"engine\.device") as raised:
+    field = "engine.device" if gpu_unavailable_reason() is not None else "engine.update"
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")) as raised:
         EpiePlan(patterns, EngineConfig(device=Device.GPU))
-    assert raised.value.field == "engine.device"
+    assert raised.value.field == field
