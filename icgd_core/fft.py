@@ -85,11 +85,7 @@ def fft2(
 ) -> np.ndarray:
     """Forward FFT over ``axes`` (default the last two; zero frequency at index 0), zero-padded
     to ``s`` when given."""
-    result = scipy.fft.fft2(a, s=s, axes=axes, norm=norm, workers=workers, overwrite_x=False)
-    if out is None:
-        return result
-    out[...] = result
-    return out
+    return _into(out, scipy.fft.fft2(a, s=s, axes=axes, norm=norm, workers=workers))
 
 
 def ifft2(
@@ -103,7 +99,11 @@ def ifft2(
 ) -> np.ndarray:
     """Inverse FFT over ``axes`` (default the last two), the inverse of :func:`fft2` with the same
     ``norm``."""
-    result = scipy.fft.ifft2(a, s=s, axes=axes, norm=norm, workers=workers, overwrite_x=False)
+    return _into(out, scipy.fft.ifft2(a, s=s, axes=axes, norm=norm, workers=workers))
+
+
+def _into(out: np.ndarray | None, result: np.ndarray) -> np.ndarray:
+    """``result``, or ``out`` with ``result`` written into it."""
     if out is None:
         return result
     out[...] = result

@@ -115,21 +115,10 @@ def _reference_pass(state: EngineState, amplitudes, batches, alpha, beta, *, upd
         object_updates, probe_update = [], np.zeros_like(probe)
         for i in batch:
             y, x = starts[i]
-            patch = obj[y : y + k, x : x + k].copy()
-            shifted = fourier_shift(probe, tuple(frac[i]))
-            psi = shifted * patch
-            big_psi = np.fft.fft2(psi, norm="ortho")
-            error += np.sum(((np.abs(big_psi) - amplitudes[i]) ** 2)[measured])
-            constrained = np.where(measured, amplitudes[i] * np.exp(1j * np.angle(big_psi)),
-                                   big_psi)
-            chi = np.fft.ifft2(constrained, norm="ortho") - psi
-            halo = obj[y - 1 : y + k + 1, x - 1 : x + k + 1]
-            for axis, derivative in enumerate(
-                ((halo[2:, 1:-1] - halo[:-2, 1:-1]) / 2, (halo[1:-1, 2:] - halo[1:-1, :-2]) / 2)
-            ):
-                g = shifted * derivative
-                num[i, axis] = np.sum(np.conj(g) * chi).real
-                den[i, axis] = np.sum(np.abs(g) ** 2)
+            patch, shifted, chi, residual, num[i], den[i] = _reference_position(
+                obj, probe, (y, x), frac[i], amplitudes[i], measured
+            )
+            error += residual
             object_updates.append((y, x, alpha * np.conj(shifted) * chi / peak_probe))
             probe_update += beta * fourier_shift(np.conj(patch) * chi, tuple(-frac[i])) / (
                 np.max(np.abs(patch)) ** 2
@@ -140,6 +129,31 @@ def _reference_pass(state: EngineState, amplitudes, batches, alpha, beta, *, upd
         if update_probe:
             probe += probe_update
     return obj, probe, error / np.sum(amplitudes**2), num, den
+
+
+def _reference_position(obj, probe, start, fraction, amplitude, measured):
+    """One position of the float64 reference: the object ``patch`` at ``start``, the probe
+    ``shifted`` by ``fraction`` px, the exit-wave correction ``chi`` of the modulus constraint
+    (on the ``measured`` frequencies only), its ``Σ(|Ψ| − √I)²``, and EQ5's numerator and
+    denominator per axis (2,)."""
+    num, den = np.zeros(2), np.zeros(2)
+    k = probe.shape[0]
+    y, x = start
+    patch = obj[y : y + k, x : x + k].copy()
+    shifted = fourier_shift(probe, tuple(fraction))
+    psi = shifted * patch
+    big_psi = np.fft.fft2(psi, norm="ortho")
+    residual = np.sum(((np.abs(big_psi) - amplitude) ** 2)[measured])
+    constrained = np.where(measured, amplitude * np.exp(1j * np.angle(big_psi)), big_psi)
+    chi = np.fft.ifft2(constrained, norm="ortho") - psi
+    halo = obj[y - 1 : y + k + 1, x - 1 : x + k + 1]
+    for axis, derivative in enumerate(
+        ((halo[2:, 1:-1] - halo[:-2, 1:-1]) / 2, (halo[1:-1, 2:] - halo[1:-1, :-2]) / 2)
+    ):
+        g = shifted * derivative
+        num[axis] = np.sum(np.conj(g) * chi).real
+        den[axis] = np.sum(np.abs(g) ** 2)
+    return patch, shifted, chi, residual, num, den
 
 
 def _embed(amplitudes: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:

@@ -10,7 +10,14 @@ import dataclasses
 
 import numpy as np
 import pytest
-from test_engine import K_SMALL, _embed, _geometry, _small_experiment, _sparse_problem
+from test_engine import (
+    K_SMALL,
+    _embed,
+    _geometry,
+    _reference_position,
+    _small_experiment,
+    _sparse_problem,
+)
 from test_engine import _upsampled_sparse_problem as _upsampled_problem
 
 from icgd_core.config import (
@@ -70,21 +77,10 @@ def _reference_simultaneous(state: EngineState, amplitudes, batches, alpha, beta
         probe_sum, weight = np.zeros_like(probe), np.zeros(probe.shape)
         for i in batch:
             y, x = starts[i]
-            patch = obj[y : y + k, x : x + k].copy()
-            shifted = fourier_shift(probe, tuple(frac[i]))
-            psi = shifted * patch
-            big_psi = np.fft.fft2(psi, norm="ortho")
-            error += np.sum(((np.abs(big_psi) - amplitudes[i]) ** 2)[measured])
-            constrained = np.where(measured, amplitudes[i] * np.exp(1j * np.angle(big_psi)),
-                                   big_psi)
-            chi = np.fft.ifft2(constrained, norm="ortho") - psi
-            halo = obj[y - 1 : y + k + 1, x - 1 : x + k + 1]
-            for axis, derivative in enumerate(
-                ((halo[2:, 1:-1] - halo[:-2, 1:-1]) / 2, (halo[1:-1, 2:] - halo[1:-1, :-2]) / 2)
-            ):
-                g = shifted * derivative
-                num[i, axis] = np.sum(np.conj(g) * chi).real
-                den[i, axis] = np.sum(np.abs(g) ** 2)
+            patch, shifted, chi, residual, num[i], den[i] = _reference_position(
+                obj, probe, (y, x), frac[i], amplitudes[i], measured
+            )
+            error += residual
             object_sum[y : y + k, x : x + k] += np.conj(shifted) * chi
             illumination[y : y + k, x : x + k] += np.abs(shifted) ** 2
             probe_sum += fourier_shift(np.conj(patch) * chi, tuple(-frac[i]))
