@@ -2,8 +2,9 @@
 
 A checkpoint is the engine state, the run's :class:`~icgd_core.workflow_types.RunLog`, the
 stage-B snapshot (:class:`StageBSnapshot`, once reached) and what stage 0 fixed. On disk it is a
-directory holding ``state.json`` (scalars, the RNG state, the config) and ``arrays.npz`` (object,
-probe, positions, the stage-B state, accumulated shifts, position history). It is written into a
+directory holding ``state.json`` (scalars, the RNG state, the config, the stage boundaries reached
+and the convergence blocks' rates) and ``arrays.npz`` (object, probe, positions, the stage-B
+state, accumulated shifts, position history, the convergence mark). It is written into a
 temporary sibling and renamed into place, so a crash never leaves half of one.
 """
 
@@ -119,6 +120,9 @@ class Checkpoint:
             "positions_nominal_A": self.positions_nominal_A,
             "positions_calibrated_A": self.positions_calibrated_A,
         }
+        for name in ("mark_A", "step_A"):  # the convergence blocks (``stopping = converged``)
+            if getattr(self.log, name) is not None:
+                arrays[name] = getattr(self.log, name)
         groups = {
             "saved_b": {} if self.stage_b is None else self.stage_b._arrays(),
             "shifts": self.log.shifts,
@@ -142,6 +146,10 @@ class Checkpoint:
             "calibration": self.calibration,
             "timings_s": dict(self.log.timings_s),
             "has_saved_b": self.stage_b is not None,
+            "stage_ends": dict(self.log.stage_ends),
+            "stopped_early": dict(self.log.stopped_early),
+            "mark_iteration": self.log.mark_iteration,
+            "block_rates_A": list(self.log.block_rates_A),
         }
 
     @staticmethod
@@ -181,6 +189,13 @@ class Checkpoint:
             shifts=groups["shifts"],
             positions_history=groups["positions_history"],
             timings_s=scalars["timings_s"],
+            # absent from checkpoints written before stopping by convergence: a fixed schedule
+            stage_ends=scalars.get("stage_ends", {}),
+            stopped_early=scalars.get("stopped_early", {}),
+            mark_iteration=scalars.get("mark_iteration", -1),
+            mark_A=arrays.get("mark_A"),
+            step_A=arrays.get("step_A"),
+            block_rates_A=tuple(scalars.get("block_rates_A", ())),
         )
         return cls(
             config_json=scalars["config_json"],

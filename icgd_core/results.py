@@ -5,7 +5,9 @@ Layout: ``object`` (complex64, chunked), ``probe``, ``positions/{nominal, calibr
 ``metrics/{error, position_update_rms}``, optional ``analysis/<name>`` (the precision
 analysis: ``positions_A``, ``species``, ``displacements_A``, ...); attributes hold the config,
 the dataset sha256, the software version, timings, the calibration, the ``upsample`` decision
-(factor, rule and evidence), the LPF cut-off and (from the worker) the ``precision`` summary.
+(factor, rule and evidence), the LPF cut-off, the iteration each stage ended at
+(``stage_ends``) and why a stage ended before its count (``stopped_early``, under
+``schedule.stopping = converged``), and (from the worker) the ``precision`` summary.
 The group is written into a temporary sibling directory and renamed into place, so a reader
 never sees half a result.
 """
@@ -109,6 +111,8 @@ def write_results(
             "object_origin_A": list(map(float, result.object_origin_A)),
             "calibration": result.calibration,
             "upsample": result.upsample,
+            "stage_ends": dict(result.stage_ends),
+            "stopped_early": dict(result.stopped_early),
         }
         root_attrs.update(attrs or {})
         group.attrs.update(root_attrs)

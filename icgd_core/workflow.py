@@ -14,7 +14,10 @@ to its empirical-Bayes estimate), refine object and probe for ``final`` iteratio
 for comparison.
 
 The stages are data (:mod:`icgd_core.workflow_stages`: what each does on entry, which position
-update it applies). The workflow reports through one callback and never prints; all state lives
+update it applies). Under ``schedule.stopping = converged`` a stage ends once its measured
+criterion holds (:func:`~icgd_core.workflow_stages.track_convergence`), its count an upper bound,
+and the next starts there; the boundaries reached are in the run log, so checkpoints and results
+carry them. The workflow reports through one callback and never prints; all state lives
 in a :class:`~icgd_core.checkpoint.Checkpoint` (engine state, run log, stage-B snapshot), so a
 run can stop and resume anywhere.
 """
@@ -61,7 +64,7 @@ from icgd_core.workflow_stages import (
     span_at,
     stage_plan,
     stage_table,
-    total_iterations,
+    track_convergence,
 )
 from icgd_core.workflow_start import (
     check_counts,
@@ -110,6 +113,17 @@ class _Run:
         self.stage_b: StageBSnapshot | None = checkpoint.stage_b
         self.k_cut: float | None = checkpoint.k_cut_invA
         self.probe_hold = probe_hold_reason(config, plan.noise_model)
+        self.table = stage_table(config, self.log.stage_ends)  # the boundaries reached so far
+
+    @property
+    def total(self) -> int:
+        """Iterations of the run: under ``schedule.stopping = converged`` the most it may still
+        take, given the boundaries reached so far."""
+        return self.table[-1].end if self.table else 0
+
+    def _stage_length(self, stage: Stage) -> int:
+        """Iterations ``stage`` runs (or, not yet ended, may run); 0 if the plan skips it."""
+        return next((s.end - s.first for s in self.table if s.stage is stage), 0)
 
     # -- the stages' position updates -------------------------------------------------------
     def _pieces(self, stage_iteration: int) -> int:
@@ -165,9 +179,9 @@ class _Run:
             update_object=False,
             update_probe=False, position_step=self.config.positions,
         )
-        s = self.config.schedule
         reference = self.checkpoint.positions_calibrated_A
-        deviation = self._unclaimed(target_A - reference, reference, self._pieces(s.B - s.A - 1))
+        last_pieces = self._pieces(self._stage_length(Stage.STAGE2) - 1)  # as stage 2 ended
+        deviation = self._unclaimed(target_A - reference, reference, last_pieces)
         if probe.gd_denominator is None:
             raise ValueError("the engine returned no GD denominator for a position step")
         bound = cramer_rao_A2(probe.gd_denominator, float(self.state.pixel_size_A))
@@ -315,6 +329,27 @@ class _Run:
         self.iteration += 1
         return self.log.position_update_rms_A[-1]
 
+    def close_stage(self, span: StageSpan) -> str | None:
+        """After an iteration of ``span``: record the stage's end if it has reached its planned
+        end or converged (``schedule.stopping``), with the boundaries that follow; the message
+        for the progress report when it ended early, else none."""
+        self.log, early = track_convergence(
+            span, self.log, self.config.schedule, self.state.positions_A
+        )
+        if early is None and self.iteration != span.end:
+            return None
+        self.log = self.log.reached(
+            span.stage.value, self.state.positions_A.copy(), end=self.iteration, early=early
+        )
+        self.table = stage_table(self.config, self.log.stage_ends)
+        if early is None:
+            return None
+        return (
+            f"{span.stage.title_in(self.config.mode)} ended after {self.iteration - span.first} "
+            f"of at most {span.end - span.first} iterations (schedule.stopping = converged): "
+            f"{early}"
+        )
+
     # -- snapshots ----------------------------------------------------------------------------
     def snapshot(self) -> Checkpoint:
         """The run as a checkpoint before its next iteration (the engine's arrays copied)."""
@@ -408,28 +443,27 @@ def reconstruct(
     check_counts(plan.mean_intensity, config, plan.noise_model)
     ny, nx = dataset.scan_shape
     run = _Run(checkpoint, config, plan, (int(ny), int(nx)), decision)
-    table = stage_table(config)
-    total = total_iterations(config)
     stage_name = Stage.STAGE1.value
     try:
-        while run.iteration < total:
-            span = span_at(table, run.iteration)
+        while run.iteration < run.total:
+            span = span_at(run.table, run.iteration)
             stage_name = span.stage.value
             started = time.perf_counter()
             update_rms = run.step(span)
+            ended_early = run.close_stage(span)
             run.log = run.log.timed(stage_name, time.perf_counter() - started)
-            if run.iteration == span.end:
-                run.log = run.log.reached(stage_name, run.state.positions_A.copy())
-            if span.holds_probe and run.iteration == span.first + 1 and run.probe_hold:
-                message = run.probe_hold if message is None else f"{message}; {run.probe_hold}"
+            holds = span.holds_probe and run.iteration == span.first + 1
+            for note in filter(None, (run.probe_hold if holds else None, ended_early)):
+                message = note if message is None else f"{message}; {note}"
             if callback is not None:
+                now = span_at(run.table, run.iteration - 1)  # its end as recorded, if it ended
                 callback(
                     ProgressReport(
                         stage=span.stage,
                         stage_iteration=run.iteration - span.first,
-                        stage_iterations_total=span.end - span.first,
+                        stage_iterations_total=now.end - now.first,
                         iteration=run.iteration - 1,
-                        iterations_total=total,
+                        iterations_total=run.total,
                         error=run.log.error[-1],
                         position_update_rms_A=update_rms,
                         message=message,
@@ -437,7 +471,7 @@ def reconstruct(
                 )
                 message = None  # the decision is reported once, with the first report
             if on_checkpoint is not None and checkpoint_every and (
-                run.iteration % checkpoint_every == 0 and run.iteration < total
+                run.iteration % checkpoint_every == 0 and run.iteration < run.total
             ):
                 on_checkpoint(run.snapshot())
     except Exception as cause:

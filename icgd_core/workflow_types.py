@@ -72,10 +72,17 @@ class ProgressReport:
 class RunLog:
     """What a run has recorded so far, shared by checkpoints and results.
 
-    ``error`` (Σ(|Ψ|−√I)²/ΣI) and ``position_update_rms_A`` (Å): one entry per iteration done;
-    ``shifts``: the accumulated ``(N, 2)`` shifts of each constraint class, Å;
-    ``positions_history``: the positions at the end of each stage done, Å; ``timings_s``:
-    seconds spent per stage.
+    ``error`` (Σ(|Ψ|−√I)²/ΣI) and ``position_update_rms_A`` (Å): one entry per iteration
+    done; ``shifts``: the accumulated ``(N, 2)`` shifts of each constraint class, Å;
+    ``positions_history``: the positions at the end of each stage done, Å; ``stage_ends``: the
+    global iteration at which each stage done ended (its realised boundary; under
+    ``schedule.stopping = converged`` maybe before its count); ``stopped_early``: for each stage
+    that ended before its count, why (the measured value against its threshold);
+    ``timings_s``: seconds spent per stage. Under ``converged``, the current stage's convergence
+    blocks (:func:`~icgd_core.workflow_stages.track_convergence`): ``mark_iteration``, the
+    iterations done when the last block ended (−1: none yet); ``mark_A``, what the stage refines
+    then (``(N, 2)`` Å); ``step_A``, its net change over that block, less its mean (Å);
+    ``block_rates_A``, the drift of each block since the stage's second (Å/iteration).
     Immutable (each method returns a new log and builds new arrays), so a checkpoint holds the
     run's log as it is, without a copy.
     """
@@ -85,6 +92,12 @@ class RunLog:
     shifts: dict[str, np.ndarray] = field(default_factory=dict)
     positions_history: dict[str, np.ndarray] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
+    stage_ends: dict[str, int] = field(default_factory=dict)
+    stopped_early: dict[str, str] = field(default_factory=dict)
+    mark_iteration: int = -1
+    mark_A: np.ndarray | None = None
+    step_A: np.ndarray | None = None
+    block_rates_A: tuple[float, ...] = ()
 
     def recorded(self, error: float, update_rms_A: float) -> "RunLog":
         """The log with one more iteration's error and position update RMS (Å)."""
@@ -92,6 +105,18 @@ class RunLog:
             self,
             error=(*self.error, error),
             position_update_rms_A=(*self.position_update_rms_A, update_rms_A),
+        )
+
+    def marked(
+        self, iteration: int, tracked_A: np.ndarray, step_A: np.ndarray | None,
+        block_rates_A: tuple[float, ...],
+    ) -> "RunLog":
+        """The log with a convergence block ending after ``iteration`` iterations at
+        ``tracked_A`` after a net change ``step_A`` (``(N, 2)`` Å; arrays the caller gives up),
+        and the stage's block rates so far (Å/iteration)."""
+        return replace(
+            self, mark_iteration=iteration, mark_A=tracked_A, step_A=step_A,
+            block_rates_A=block_rates_A,
         )
 
     def plus_shifts(self, parts: Mapping[str, np.ndarray]) -> "RunLog":
@@ -108,9 +133,19 @@ class RunLog:
         """The log with the shifts of the classes in ``parts`` set to them (Å)."""
         return replace(self, shifts={**self.shifts, **parts})
 
-    def reached(self, stage: str, positions_A: np.ndarray) -> "RunLog":
-        """The log with the positions (Å) at the end of ``stage``."""
-        return replace(self, positions_history={**self.positions_history, stage: positions_A})
+    def reached(
+        self, stage: str, positions_A: np.ndarray, *, end: int, early: str | None = None
+    ) -> "RunLog":
+        """The log with the positions (Å) at the end of ``stage``, the global iteration ``end``
+        at which it ended and, if that was before its count, why (``early``)."""
+        return replace(
+            self,
+            positions_history={**self.positions_history, stage: positions_A},
+            stage_ends={**self.stage_ends, stage: end},
+            stopped_early=self.stopped_early if early is None else {
+                **self.stopped_early, stage: early
+            },
+        )
 
     def timed(self, stage: str, seconds: float) -> "RunLog":
         """The log with ``seconds`` more spent in ``stage``."""
@@ -169,6 +204,16 @@ class ReconstructionResult:
     def timings_s(self) -> dict[str, float]:
         """Seconds spent per stage."""
         return self.log.timings_s
+
+    @property
+    def stage_ends(self) -> dict[str, int]:
+        """The global iteration at which each stage done ended (:attr:`RunLog.stage_ends`)."""
+        return self.log.stage_ends
+
+    @property
+    def stopped_early(self) -> dict[str, str]:
+        """Why each stage that ended before its count did (:attr:`RunLog.stopped_early`)."""
+        return self.log.stopped_early
 
 
 class ReconstructionStopped(Exception):

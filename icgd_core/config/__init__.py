@@ -32,6 +32,7 @@ from icgd_core.config.positions import (
     ProbeDuringAffine,
     ScheduleConfig,
     Stage2Remainder,
+    Stopping,
 )
 from icgd_core.config.reconstruction import (
     AnalysisConfig,
@@ -71,6 +72,7 @@ __all__ = [
     "ReconstructionConfig",
     "ScheduleConfig",
     "Stage2Remainder",
+    "Stopping",
     "UpdateMode",
     "Upsample",
     "check_geometry",

@@ -17,6 +17,7 @@ __all__ = [
     "ProbeDuringAffine",
     "ScheduleConfig",
     "Stage2Remainder",
+    "Stopping",
 ]
 
 
@@ -54,8 +55,27 @@ class PositionsConfig(_Strict):
     the data (:mod:`icgd_core.constraints.noise`). No effect on noise-free data or in ``gd``."""
 
 
+class Stopping(StrEnum):
+    """What ends a stage: its count in the schedule, or measured convergence."""
+
+    FIXED = "fixed"
+    """Every stage runs its count: ``[0, A)``, ``[A, B)``, ``[B, C)``, then ``final`` (paper)."""
+    CONVERGED = "converged"
+    """Each stage ends once its criterion holds (after ``min_stage_iterations``), at the latest
+    after its count; the next stage starts there, so the counts are upper bounds on each
+    stage's length. The criteria are tested every ``window`` iterations: with positions fixed
+    (stage 1, stage 4) the error's relative decrease per iteration below ``error_decrease``;
+    with positions moving (stages 2 and 3) the positions' drift (their net change per window,
+    less its mean translation and what fluctuates from window to window) times the iterations
+    left to the stage's bound below ``shift_tol_A``, at two tests in a row. A slow drift is
+    progress (on noise-free data the positions approach the truth at ~3e-5 Å per iteration
+    long after the update looks small), so it is assumed to keep its pace to the bound."""
+
+
 class ScheduleConfig(_Strict):
-    """Iteration boundaries of the four stages (paper Fig. 7): ``0 ≤ A ≤ B ≤ C``."""
+    """Iteration boundaries of the four stages (paper Fig. 7): ``0 ≤ A ≤ B ≤ C``; under
+    ``stopping = converged`` the lengths ``A``, ``B − A``, ``C − B`` and ``final`` are upper
+    bounds."""
 
     A: Annotated[int, Field(ge=0, le=10**6)] = 50
     """End of stage 1 (ePIE, positions fixed)."""
@@ -65,6 +85,35 @@ class ScheduleConfig(_Strict):
     """End of stage 3 (plain GD whose accumulated shifts feed the HPF constraint)."""
     final: Annotated[int, Field(ge=0, le=10**6)] = 100
     """Stage 4 iterations: refine object and probe at the final positions."""
+    stopping: Stopping = Stopping.FIXED
+    """``fixed``: every stage runs its count (the paper); ``converged``: a stage ends when its
+    measured convergence criterion holds, its count an upper bound (see :class:`Stopping`).
+    Measured on the shared files (A 10 / B 150 / C 200 / final 10): noise-free, ``converged``
+    ran 182 iterations (stage 2 to 141, stage 3 to 172) and ended at 0.0037 Å from the truth,
+    ``fixed`` 210 and 0.00353 Å (0.00353–0.00354 over three seeds); at 1e5 e/Å² the noise's
+    slow wander reads as drift and ``converged`` runs the counts (0.0867 Å both). Not the same
+    accuracy within the spread, so ``fixed`` is the default."""
+    min_stage_iterations: Annotated[int, Field(ge=1, le=10**6)] = 20
+    """``converged``: the fewest iterations of a stage before it may end early (a stage with a
+    smaller count runs its count); [1, 10⁶]. Twenty: two windows, the fewest that show a
+    decay."""
+    window: Annotated[int, Field(ge=1, le=1000)] = 10
+    """``converged``: iterations per convergence test; [1, 1000]. Ten: a net change over ten
+    iterations averages the iteration-to-iteration jitter of the updates (on the shared 1e5
+    e/Å² file, after 80 iterations, the update is 7–8 mÅ RMS per iteration while the net
+    change over ten is under 2 mÅ per iteration)."""
+    error_decrease: Annotated[float, Field(gt=0, lt=1)] = 1e-2
+    """``converged``, stages with fixed positions: the error's mean relative decrease per
+    iteration over a window, ``(e[t−window] − e[t]) / (window · e[t])``, below which the stage
+    ends; (0, 1). 1 %: on noise-free data the error keeps falling by about that much per
+    iteration for long (a 16 × 16 simulation: 3.6 % after 20 iterations of stage 1, 1.1 %
+    after 40), where the object has what the positions need; with counting noise it is flat
+    within a few iterations (the shared 1e5 e/Å² file: under 0.1 % after 3)."""
+    shift_tol_A: Annotated[float, Field(gt=0, le=1)] = 1e-3
+    """``converged``, stages that move positions: the motion still to come (Å RMS, the drift
+    kept to the stage's bound) below which the stage ends; (0, 1] Å. 1 mÅ: a fifth of the
+    0.005 Å the shared noise-free data reach, so a run that stops here ends within about that
+    of one that runs its counts."""
 
     @model_validator(mode="after")
     def _ordered(self) -> Self:
@@ -76,7 +125,7 @@ class ScheduleConfig(_Strict):
 
     @property
     def total(self) -> int:
-        """Iterations of all four stages."""
+        """Iterations of all four stages (under ``converged``: at most)."""
         return self.C + self.final
 
 

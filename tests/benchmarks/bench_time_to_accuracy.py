@@ -2,15 +2,17 @@
 residual against the truth, and seconds per iteration and peak memory of a large scan.
 
     python tests/benchmarks/bench_time_to_accuracy.py [--A 10 --B 150 --C 200 --final 10]
-        [--only noise_free,dose1e5,synthetic] [--scan 128] [--detector 128] [--iterations 3]
-        [--quick]
+        [--only noise_free,dose1e5,synthetic] [--configs default,fastest,converged]
+        [--scan 128] [--detector 128] [--iterations 3] [--quick]
 
 Rows ``noise_free`` (``mos2_df0A_32x32_h_mixture.h5``; thresholds 0.01 and 0.005 Å) and
 ``dose1e5`` (``..._dose1e5.h5``; 0.05 Å, and 0.1 Å to show where it gets) run iCGD with two
-configs: ``default`` (only the experiment, from the file's attributes, and the schedule set)
-and ``fastest`` (the default plus :data:`FASTEST`). The residual is the RMS distance to
-``positions_true`` after removing the mean translation, Å, evaluated after every iteration (a
-checkpoint per iteration).
+configs: ``default`` (only the experiment, from the file's attributes, and the schedule set),
+``fastest`` (the default plus :data:`FASTEST`) and ``converged`` (the default plus
+:data:`CONVERGED`: ``schedule.stopping = converged``, the schedule's counts upper bounds);
+``--configs`` picks some. Each config's row ends with the iteration each stage ended at. The
+residual is the RMS distance to ``positions_true`` after removing the mean translation, Å,
+evaluated after every iteration (a checkpoint per iteration).
 
 "Reaches a threshold" means: the first iteration after which the current positions are below it
 **and stay below until the end**. iCGD's positions are not monotone: stage 3 runs plain GD, and
@@ -72,6 +74,9 @@ ROWS = (*(name for name, _, _ in SHARED_ROWS), "synthetic")
 # upsample 1 runs about 3x faster per iteration but ends near 0.035 Å (README), above 0.01.
 FASTEST: dict = {"positions": {"alpha_pos": 2.0}}
 """Overrides of the default config (sections as JSON data) that reach the thresholds soonest."""
+CONVERGED: dict = {"schedule": {"stopping": "converged"}}
+"""Overrides of the default config: stages end by measured convergence, the counts as bounds."""
+CONFIGS = {"default": {}, "fastest": FASTEST, "converged": CONVERGED}
 
 _DEFAULT_SCHEDULE = (10, 150, 200, 10)
 _QUICK_SCHEDULE = (2, 6, 8, 2)
@@ -84,6 +89,7 @@ class _Trace:
     residual_A: tuple[float, ...]
     seconds: tuple[float, ...]
     upsample: int | None
+    stage_ends: tuple[int, ...] = ()
 
 
 def _merged(base: dict, overrides: dict) -> dict:
@@ -132,7 +138,8 @@ def _traced_run(dataset, config: ReconstructionConfig) -> _Trace:
     seconds.append(time.perf_counter() - started - clock["overhead"])
     residual.append(rms_error_A(result.positions_final_A, truth))
     factor = (result.upsample or {}).get("factor")
-    return _Trace(tuple(residual), tuple(seconds), factor)
+    ends = tuple(getattr(result, "stage_ends", {}).values())  # absent before stopping rules
+    return _Trace(tuple(residual), tuple(seconds), factor, ends)
 
 
 def _reached(trace: _Trace, threshold_A: float) -> tuple[int, float] | None:
@@ -148,8 +155,8 @@ def _shared_rows(names: set[str], schedule: dict, configs: dict[str, dict]) -> f
     """Print the threshold table; return the ``fastest`` seconds to 0.01 Å on ``noise_free``."""
     if not names & {name for name, _, _ in SHARED_ROWS}:
         return math.nan
-    print(f"{'row':<11} {'config':<8} {'up':>2} {'threshold':>9} {'iters':>5} {'seconds':>8} "
-          f"{'final_A':>8} {'total_it':>8} {'total_s':>8}")
+    print(f"{'row':<11} {'config':<9} {'up':>2} {'threshold':>9} {'iters':>5} {'seconds':>8} "
+          f"{'final_A':>8} {'total_it':>8} {'total_s':>8} stage_ends")
     to_001 = math.nan
     for name, file_name, thresholds in SHARED_ROWS:
         if name not in names:
@@ -162,9 +169,10 @@ def _shared_rows(names: set[str], schedule: dict, configs: dict[str, dict]) -> f
             for threshold in thresholds:
                 hit = _reached(trace, threshold)
                 its, secs = ("-", "-") if hit is None else (f"{hit[0]}", f"{hit[1]:.1f}")
-                print(f"{name:<11} {label:<8} {trace.upsample or '?':>2} {threshold:9.3f} "
+                print(f"{name:<11} {label:<9} {trace.upsample or '?':>2} {threshold:9.3f} "
                       f"{its:>5} {secs:>8} {trace.residual_A[-1]:8.4f} "
-                      f"{len(trace.residual_A):8d} {trace.seconds[-1]:8.1f}", flush=True)
+                      f"{len(trace.residual_A):8d} {trace.seconds[-1]:8.1f} "
+                      f"{'/'.join(map(str, trace.stage_ends))}", flush=True)
                 if name == "noise_free" and label == "fastest" and threshold == 0.01 and hit:
                     to_001 = hit[1]
     return to_001
@@ -221,6 +229,8 @@ def main(argv=None) -> int:
     for key, default in zip(("A", "B", "C", "final"), _DEFAULT_SCHEDULE, strict=True):
         parser.add_argument(f"--{key}", type=int, default=None, help=f"default {default}")
     parser.add_argument("--only", default=",".join(ROWS), help="comma-separated rows")
+    parser.add_argument("--configs", default=",".join(CONFIGS),
+                        help="comma-separated configs of the shared rows")
     parser.add_argument("--scan", type=int, default=128, help="synthetic scan side, positions")
     parser.add_argument("--detector", type=int, default=128, help="synthetic detector side, px")
     parser.add_argument("--iterations", type=int, default=3, help="synthetic iterations")
@@ -243,7 +253,11 @@ def main(argv=None) -> int:
         names &= {"noise_free", "synthetic"}
         args.scan, args.detector, args.iterations = 16, 64, 2
     schedule = schedule_of(args)
-    configs = {"default": {}, "fastest": FASTEST}
+    chosen = args.configs.split(",")
+    if unknown := set(chosen) - set(CONFIGS):
+        print(f"--configs: unknown {sorted(unknown)}; known: {list(CONFIGS)}", file=sys.stderr)
+        return 2
+    configs = {label: CONFIGS[label] for label in chosen}
     print(f"schedule {schedule}; fastest = default + {json.dumps(FASTEST)}"
           f"{'; quick smoke run' if args.quick else ''}")
     to_001 = _shared_rows(names, schedule, configs)

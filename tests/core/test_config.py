@@ -24,7 +24,10 @@ def _error_locs(exc: ValidationError) -> set[tuple]:
 
 def test_example_is_complete_and_round_trips():
     data = _base()
-    assert data["schedule"] == {"A": 50, "B": 1850, "C": 2150, "final": 100}
+    assert data["schedule"] == {
+        "A": 50, "B": 1850, "C": 2150, "final": 100, "stopping": "fixed",
+        "min_stage_iterations": 20, "window": 10, "error_decrease": 0.01, "shift_tol_A": 0.001,
+    }
     assert data["affine"]["weight"] == 4.0
     assert data["line"]["weight"] == 0.5
     assert data["line"]["pieces_every"] == 400

@@ -146,7 +146,7 @@ def test_results_store_opens_with_zarr(small, tmp_path):
     np.testing.assert_array_equal(group["positions/final"][...], result.positions_final_A)
     assert group["positions/history/stage2"].shape == (dataset.n_positions, 2)
     assert group.attrs["dataset_sha256"] == "abc"
-    assert group.attrs["config"]["schedule"] == SCHEDULE
+    assert group.attrs["config"]["schedule"].items() >= SCHEDULE.items()
     assert group.attrs["completed"] is True
     # writing again replaces the group whole and leaves no temporary siblings behind
     write_results(result, path)

@@ -47,7 +47,8 @@ def test_create_and_get_with_etag(live, dataset):
         assert job["progress"] == 0.0
         assert job["attempt"] == 0
         assert job["labels"] == {"sample": "MoS2"}
-        assert job["config"]["schedule"] == {"A": 1, "B": 2, "C": 3, "final": 1}
+        assert job["config"]["schedule"].items() >= {"A": 1, "B": 2, "C": 3, "final": 1}.items()
+        assert job["config"]["schedule"]["stopping"] == "fixed"  # a default filled in
         assert job["config"]["engine"]["alpha"] == 1.0  # stored complete, defaults filled in
         first = c.get(r.headers["Location"])
         etag = first.headers["ETag"]
