@@ -19,8 +19,13 @@ The estimate is an upper bound of the arrays that are alive at the same time, in
   choose, :data:`~icgd_core.config.UPSAMPLE_AUTO_MAX`), times :data:`OBJECT_COPIES`
   (engine state, deformed object, checkpoint snapshot, the constraints' double-precision FFT,
   the results);
-- **engine**: the probe (``(u K)²`` complex, :data:`PROBE_COPIES` of it) and the batch work
-  buffers (at most ``2²⁰`` window pixels per batch, or one window when a window is larger);
+- **engine**: the probe (``(u K)²`` complex, :data:`PROBE_COPIES` of it), the batch work
+  buffers (at most ``2²⁰`` window pixels per batch, or one window when a window is larger) and
+  what each pass holds per position: its sub-pixel Fourier ramps, made as ``(N, 2, u K)``
+  complex128 phases and their exponential and kept as four ``(N, u K)`` complex arrays (the
+  ramps and their conjugates), i.e. :func:`ramp_bytes_per_pixel` bytes per position and window
+  side pixel at most, and :data:`POSITION_OBJECT_BYTES` of per-position views; in a dense
+  256² scan of 128² patterns the ramps alone take some 0.8 GB while they are made;
 - :data:`PROCESS_BASE_BYTES` for the interpreter and its libraries.
 """
 
@@ -34,6 +39,7 @@ from icgd_core.physics import real_space_pixel_A
 __all__ = [
     "CALIBRATION_WORK_BYTES",
     "OBJECT_COPIES",
+    "POSITION_OBJECT_BYTES",
     "PROBE_COPIES",
     "PROCESS_BASE_BYTES",
     "MemoryEstimate",
@@ -41,6 +47,7 @@ __all__ = [
     "default_memory_limit_bytes",
     "estimate_job_memory",
     "estimate_job_memory_bytes",
+    "ramp_bytes_per_pixel",
 ]
 
 OBJECT_COPIES = 8
@@ -49,6 +56,9 @@ PROBE_COPIES = 8
 """Probe-sized complex arrays alive at once (probe, its update, snapshot, results)."""
 PROCESS_BASE_BYTES = 256 * 2**20
 """The worker process before any array: interpreter, NumPy, SciPy, h5py, zarr."""
+POSITION_OBJECT_BYTES = 1024
+"""Python objects a pass keeps per position (views of its ramps, amplitudes and GD sums, its
+window start as a list; measured about 0.7 kB)."""
 
 _HALO_PX = 1  # icgd_core.engine.grid.HALO_PX (not imported: that would load SciPy)
 _BATCH_ELEMENTS = 1 << 20  # icgd_core.engine.epie._BUFFER_ELEMENTS: window pixels per batch
@@ -59,6 +69,17 @@ CALIBRATION_WORK_BYTES = 2 * 2**22 * 8
 (whole patterns, fewer when the stack is smaller) and its whole-number test
 (``icgd_core.calibration.com``)."""
 _FLOAT32 = 4
+_RAMP_PHASE_BYTES = 2 * 2 * 16  # (N, 2, W) complex128 phases and their exponential, per N·W
+
+
+def ramp_bytes_per_pixel(complex_item: int) -> int:
+    """Bytes per position and window-side pixel while a pass makes its sub-pixel ramps: the
+    complex128 phases and their exponential, its cast to the engine's complex dtype
+    (``complex_item`` bytes) and the two contiguous per-axis ramps; more than the four
+    ``(N, W)`` arrays (ramps and conjugates) kept afterwards."""
+    return _RAMP_PHASE_BYTES + 4 * complex_item
+
+
 _GIB = 2**30
 
 
@@ -148,7 +169,11 @@ def estimate_job_memory(
     per_window += real_item * (2 * detector * detector + upsampled)
     # One position's contiguous patch and 2D ramp (engine._workspace): two windows more.
     single = 2 * window * window * complex_item
-    engine = PROBE_COPIES * window * window * complex_item + capacity * per_window + single
+    # Per position: the pass's sub-pixel ramps (while made: the larger figure) and its views.
+    positions = n * (window * ramp_bytes_per_pixel(complex_item) + POSITION_OBJECT_BYTES)
+    engine = (
+        PROBE_COPIES * window * window * complex_item + capacity * per_window + single + positions
+    )
 
     return MemoryEstimate(
         patterns=int(patterns),

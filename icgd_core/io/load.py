@@ -36,9 +36,9 @@ from icgd_core.physics import real_space_pixel_A
 
 __all__ = ["Dataset", "check_values", "load_dataset", "load_source"]
 
-_CHUNK_BYTES = LOAD_BLOCK_BYTES // 4
-"""Bytes of frames read at a time (whole scan rows, at least one): small beside the kept
-patterns, so that a block's copies (raw, float32, checked) add little to the load's peak."""
+_CHUNK_BYTES = LOAD_BLOCK_BYTES
+"""Bytes of frames read at a time (:data:`~icgd_core.io.probe_file.LOAD_BLOCK_BYTES`, the
+block that ``DatasetInfo.load_bytes`` counts)."""
 # An all-zero pattern is implausible when patterns hold this many counts on average
 # (Poisson probability exp(-20) ≈ 2e-9); below it (very low dose) empty patterns are kept.
 _ZERO_PATTERN_MIN_MEAN = 20.0

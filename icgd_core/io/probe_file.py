@@ -40,8 +40,10 @@ _SUFFIXES = {**DATA_SUFFIXES, ".hdr": DataFormat.MIB}
 _ZARR_MARKERS = ("zarr.json", ".zgroup", ".zarray")
 NOMINAL_NAME = "positions_nominal"
 TRUE_NAME = "positions_true"
-LOAD_BLOCK_BYTES = 64 << 20
-"""Raw bytes the loader reads at a time (whole scan rows, at least one)."""
+LOAD_BLOCK_BYTES = 16 << 20
+"""Bytes of frames the loader reads at a time (whole scan rows, at least one; counted at
+least 4 bytes a pixel): small beside the kept patterns, so that a block's copies (raw, float32,
+checked) add little to the load's peak. :attr:`DatasetInfo.load_bytes` counts this block."""
 # Pattern-sized float32 copies a block passes through besides its float32 copy: binned,
 # value-checked (NaN zeroed, negatives clamped), ifftshifted.
 _BLOCK_PATTERN_COPIES = 3
