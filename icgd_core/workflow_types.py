@@ -20,15 +20,15 @@ class Stage(StrEnum):
     STAGE3 = "stage3"
     STAGE4 = "stage4"
 
-    @property  # shadows str.title on purpose: the public name of a stage's display title
-    def title(self) -> str:  # type: ignore[override]
-        """A human-readable name for progress displays."""
+    @property
+    def display_title(self) -> str:
+        """A human-readable name for progress displays (not ``title``: that is ``str``'s)."""
         return _TITLES[self]
 
     def title_in(self, mode: str) -> str:
         """The title in a run of `mode` (``icgd``, ``gd``, ``none``): stages 2 and 3 of the
         comparison modes say what runs there instead."""
-        return _COMPARISON_TITLES.get((str(mode), self), self.title)
+        return _COMPARISON_TITLES.get((str(mode), self), self.display_title)
 
 
 _TITLES = {

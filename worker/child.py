@@ -93,7 +93,7 @@ def stage_specs(config: ReconstructionConfig) -> tuple[list[StageSpec], int]:
     """The stages a run of `config` goes through, and its number of iterations."""
     specs = []
     if config.calibration.enabled:
-        specs.append(StageSpec(Stage.CALIBRATION.value, Stage.CALIBRATION.title, 1))
+        specs.append(StageSpec(Stage.CALIBRATION.value, Stage.CALIBRATION.display_title, 1))
     plan = stage_plan(config)
     specs += [StageSpec(s.value, s.title_in(config.mode), end - first) for s, first, end in plan]
     return specs, (plan[-1][2] if plan else 0)

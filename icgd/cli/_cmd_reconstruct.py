@@ -36,7 +36,7 @@ def _run(args) -> int:
     bar = tqdm(total=config.schedule.total, disable=args.quiet, file=sys.stderr, unit="it")
 
     def progress(report) -> None:
-        bar.set_description(report.stage.title, refresh=False)
+        bar.set_description(report.stage.display_title, refresh=False)
         bar.set_postfix(error=f"{report.error:.3g}", dr=f"{report.position_update_rms_A:.3g}Å",
                         refresh=False)
         bar.n = report.iteration + 1

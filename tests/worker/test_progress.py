@@ -190,7 +190,7 @@ def test_stage_specs_follow_the_schedule_and_mode() -> None:
         ("stage4", 3),
     ]
     assert total == 12
-    assert [s.title for s in specs] == [s.title for s in Stage]  # the workflow's titles
+    assert [s.title for s in specs] == [s.display_title for s in Stage]  # the workflow's titles
     comparison = dict(base, mode="gd")
     specs, _ = stage_specs(ReconstructionConfig.model_validate(comparison))
     assert [s.title for s in specs][2:4] == ["stage 2: plain GD", "stage 3: plain GD"]
