@@ -19,13 +19,26 @@ The estimate is an upper bound of the arrays that are alive at the same time, in
   choose, :data:`~icgd_core.config.UPSAMPLE_AUTO_MAX`), times :data:`OBJECT_COPIES`
   (engine state, deformed object, checkpoint snapshot, the constraints' double-precision FFT,
   the results);
-- **engine**: the probe (``(u K)²`` complex, :data:`PROBE_COPIES` of it), the batch work
-  buffers (at most ``2²⁰`` window pixels per batch, or one window when a window is larger) and
-  what each pass holds per position: its sub-pixel Fourier ramps, made as ``(N, 2, u K)``
-  complex128 phases and their exponential and kept as four ``(N, u K)`` complex arrays (the
-  ramps and their conjugates), i.e. :func:`ramp_bytes_per_pixel` bytes per position and window
-  side pixel at most, and :data:`POSITION_OBJECT_BYTES` of per-position views; in a dense
-  256² scan of 128² patterns the ramps alone take some 0.8 GB while they are made;
+- **engine**: the probe (``(u K)²`` complex, :data:`PROBE_COPIES` of it); what each pass holds
+  per position: its sub-pixel Fourier ramps, two ``(N, u K)`` complex arrays
+  (:func:`ramp_bytes_per_pixel`; the conjugates are formed where used) made through one
+  bounded complex128 block (:data:`RAMP_WORK_BYTES`), and :data:`POSITION_OBJECT_BYTES` of
+  per-position views and sums; in a dense 256² scan of 128² windows the ramps take 128 MiB
+  (complex64). Then the batch buffers of ``engine.update``: ``sequential`` preallocates them
+  for at most ``2²⁰`` window pixels per batch (one window when a window is larger) plus one
+  position's patch and 2D ramp; ``simultaneous`` on the CPU makes the arrays of one
+  mini-batch (``engine.batch_size`` windows, at most ``2¹⁷`` window pixels or one window:
+  :data:`SIMULTANEOUS_WINDOW_ITEMS` per window pixel) and its object update sums
+  over the object grid in float64 (counted in **object**,
+  :data:`SIMULTANEOUS_OBJECT_BYTES` per pixel);
+- with ``engine.device = gpu`` the check is of **host** memory: the patterns, the object
+  copies, the probe copies and the ramps (made on the host, then copied) are counted; the
+  mini-batch arrays, the object update sums and the device copies of amplitudes, object,
+  probe and ramps live in the device's memory, which is not checked here (a batch that does
+  not fit there fails as CuPy's out-of-memory error; lower ``engine.batch_size``);
+- the HPF fit at C (``icgd`` with ``hpf.enabled``), which runs between passes: its basis of
+  at most :data:`HPF_MAX_FIT_PEAKS` (and N / 48) peaks, :data:`HPF_FIT_BYTES` per peak and
+  position, counted in the engine part (it runs between passes, beside the plan's buffers);
 - :data:`PROCESS_BASE_BYTES` for the interpreter and its libraries.
 """
 
@@ -33,15 +46,28 @@ import math
 import os
 from dataclasses import dataclass
 
-from icgd_core.config import ConfigError, Precision, ReconstructionConfig, Upsample
+from icgd_core.config import (
+    ConfigError,
+    Device,
+    Mode,
+    Precision,
+    ReconstructionConfig,
+    UpdateMode,
+    Upsample,
+)
 from icgd_core.physics import real_space_pixel_A
 
 __all__ = [
     "CALIBRATION_WORK_BYTES",
+    "HPF_FIT_BYTES",
+    "HPF_MAX_FIT_PEAKS",
     "OBJECT_COPIES",
     "POSITION_OBJECT_BYTES",
     "PROBE_COPIES",
     "PROCESS_BASE_BYTES",
+    "RAMP_WORK_BYTES",
+    "SIMULTANEOUS_OBJECT_BYTES",
+    "SIMULTANEOUS_WINDOW_ITEMS",
     "MemoryEstimate",
     "check_job_memory",
     "default_memory_limit_bytes",
@@ -61,6 +87,11 @@ POSITION_OBJECT_BYTES = 1024
 window start as a list; measured about 0.7 kB)."""
 
 _HALO_PX = 1  # icgd_core.engine.grid.HALO_PX (not imported: that would load SciPy)
+HPF_MAX_FIT_PEAKS = 32
+"""``icgd_core.constraints.hpf.MAX_FIT_PEAKS`` (not imported: that would load SciPy)."""
+HPF_FIT_BYTES = 640
+"""Bytes per fitted HPF peak and scan position at the fit's peak: 12 float64 basis maps, their
+high-pass and the least-squares copies (measured 440–520 B on a 256² scan)."""
 _BATCH_ELEMENTS = 1 << 20  # icgd_core.engine.epie._BUFFER_ELEMENTS: window pixels per batch
 _MARGIN_PX = 8  # icgd_core.engine.state.initial_state: 8 px + 10 % of the scan's extent
 _MARGIN_FRACTION = 0.1
@@ -69,15 +100,56 @@ CALIBRATION_WORK_BYTES = 2 * 2**22 * 8
 (whole patterns, fewer when the stack is smaller) and its whole-number test
 (``icgd_core.calibration.com``)."""
 _FLOAT32 = 4
-_RAMP_PHASE_BYTES = 2 * 2 * 16  # (N, 2, W) complex128 phases and their exponential, per N·W
+_INDEX = 8  # int64 flat object indices of the simultaneous gathers and scatters
+_SIMULTANEOUS_ELEMENTS = 1 << 17  # icgd_core.engine.epie._SIMULTANEOUS_CPU_ELEMENTS
+RAMP_WORK_BYTES = 2 * 16 * (1 << 16)
+"""The complex128 block through which a pass makes its ramps (``icgd_core.engine._pass``:
+``2¹⁶`` phases, reused), twice over for its small per-block temporaries."""
+SIMULTANEOUS_OBJECT_BYTES = 64
+"""Bytes per object pixel of the simultaneous object update on the CPU at its peak: four
+float64 ``bincount`` sums (illumination, its step, the real and imaginary updates) and their
+complex128 combination and its sum (``icgd_core.engine._simultaneous``)."""
+SIMULTANEOUS_WINDOW_ITEMS = (6, 3, 2)
+"""Per window pixel of a simultaneous mini-batch on the CPU, what is alive at once at most:
+complex items (shifted probe, ramp, exit wave, probe update and two temporaries), real items
+(the illumination's squares and sum) and 8-byte items (the scattered pixels' int64 indices
+and a ``bincount``'s float64 weights); the halo window and its indices, the detector's arrays
+and, with upsampling, the window-sized factor are counted beside them."""
 
 
 def ramp_bytes_per_pixel(complex_item: int) -> int:
-    """Bytes per position and window-side pixel while a pass makes its sub-pixel ramps: the
-    complex128 phases and their exponential, its cast to the engine's complex dtype
-    (``complex_item`` bytes) and the two contiguous per-axis ramps; more than the four
-    ``(N, W)`` arrays (ramps and conjugates) kept afterwards."""
-    return _RAMP_PHASE_BYTES + 4 * complex_item
+    """Bytes per position and window-side pixel that a pass keeps for its sub-pixel ramps: the
+    two per-axis ``(N, W)`` arrays of the engine's complex dtype (``complex_item`` bytes); they
+    are made through :data:`RAMP_WORK_BYTES` at most, whatever ``N``."""
+    return 2 * complex_item
+
+
+def _sequential_buffers(capacity: int, window: int, detector: int, complex_item: int,
+                        real_item: int) -> int:
+    """The sequential pass's preallocated work arrays (``icgd_core.engine._workspace``) for
+    batches of ``capacity`` windows, and one position's contiguous patch and 2D ramp."""
+    halo = window + 2 * _HALO_PX
+    per_window = complex_item * (halo * halo + 3 * window * window + 4 * window * halo)
+    upsampled = 2 * window * window if window > detector else 0  # window factor, real buffer
+    per_window += real_item * (2 * detector * detector + upsampled)
+    return capacity * per_window + 2 * window * window * complex_item
+
+
+def _simultaneous_buffers(capacity: int, window: int, detector: int, complex_item: int,
+                          real_item: int) -> int:
+    """The arrays of one simultaneous mini-batch of ``capacity`` windows on the CPU at their
+    peak (``icgd_core.engine._simultaneous``), and the probe's spectrum and update."""
+    halo = window + 2 * _HALO_PX
+    n_complex, n_real, n_wide = SIMULTANEOUS_WINDOW_ITEMS
+    per_window = (n_complex * complex_item + n_real * real_item + n_wide * 8) * window * window
+    per_window += (_INDEX + complex_item) * halo * halo  # the halo's indices and its gather
+    # The detector's modulus, amplitudes, residual and its square; with upsampling the
+    # window-sized factor and the measured pixels of the wave, gathered.
+    per_window += 4 * real_item * detector * detector
+    if window > detector:
+        per_window += real_item * window * window + complex_item * detector * detector
+    # The probe's spectrum, its update, their product and its cast.
+    return capacity * per_window + 4 * window * window * complex_item
 
 
 _GIB = 2**30
@@ -90,9 +162,9 @@ class MemoryEstimate:
     patterns: int
     """The pattern stack (held once, as the amplitudes) and what stands beside it."""
     object: int
-    """Object-sized arrays over the field of view."""
+    """Object-sized arrays over the field of view (and the simultaneous update's sums)."""
     engine: int
-    """Probe copies and batch work buffers."""
+    """Probe copies, the per-position ramps and views, and the batch work buffers."""
     base: int
     """The process itself."""
     object_shape: tuple[int, int]
@@ -159,21 +231,36 @@ def estimate_job_memory(
     shape = (math.ceil(ey / pixel_A) + pad, math.ceil(ex / pixel_A) + pad)
     obj = OBJECT_COPIES * shape[0] * shape[1] * complex_item
 
-    capacity = max(1, _BATCH_ELEMENTS // (window * window))
-    if config.engine.batch_size is not None:
-        capacity = min(capacity, int(config.engine.batch_size))
+    engine_config = config.engine
+    if engine_config.device is Device.CPU:
+        host = True
+    elif engine_config.device is Device.GPU:  # the batch arrays are device memory
+        host = False
+    else:
+        raise ConfigError(f"engine.device: unknown device {engine_config.device!r}",
+                          field="engine.device")
+    if engine_config.update is UpdateMode.SEQUENTIAL:
+        capacity = max(1, _BATCH_ELEMENTS // (window * window))
+        buffers = _sequential_buffers
+    elif engine_config.update is UpdateMode.SIMULTANEOUS:
+        capacity = max(1, _SIMULTANEOUS_ELEMENTS // (window * window))
+        buffers = _simultaneous_buffers
+        if host:  # the object update's float64 sums; on a GPU they are device memory
+            obj += SIMULTANEOUS_OBJECT_BYTES * shape[0] * shape[1]
+    else:
+        raise ConfigError(f"engine.update: unknown mode {engine_config.update!r}",
+                          field="engine.update")
+    if engine_config.batch_size is not None:
+        capacity = min(capacity, int(engine_config.batch_size))
     capacity = min(capacity, n)
-    halo = window + 2 * _HALO_PX
-    per_window = complex_item * (halo * halo + 3 * window * window + 4 * window * halo)
-    upsampled = 2 * window * window if upsample > 1 else 0  # window-sized factor, real buffer
-    per_window += real_item * (2 * detector * detector + upsampled)
-    # One position's contiguous patch and 2D ramp (engine._workspace): two windows more.
-    single = 2 * window * window * complex_item
-    # Per position: the pass's sub-pixel ramps (while made: the larger figure) and its views.
+    work = buffers(capacity, window, detector, complex_item, real_item) if host else 0
+    # Per position: the pass's sub-pixel ramps and its views, and the block they are made in.
     positions = n * (window * ramp_bytes_per_pixel(complex_item) + POSITION_OBJECT_BYTES)
     engine = (
-        PROBE_COPIES * window * window * complex_item + capacity * per_window + single + positions
+        PROBE_COPIES * window * window * complex_item + work + positions + RAMP_WORK_BYTES
     )
+    if config.mode is Mode.ICGD and config.hpf.enabled:  # beside the plan's buffers
+        engine += n * min(n // 48, HPF_MAX_FIT_PEAKS) * HPF_FIT_BYTES
 
     return MemoryEstimate(
         patterns=int(patterns),

@@ -22,7 +22,8 @@ maps; scan noise is a flat background.
      "rescale to the bin mean" aims at, without the leakage tails that a per-pixel rescale
      leaves when the lattice is not on the Fourier grid.  The fit also absorbs the noise's
      projection on its ``12 · J`` basis functions (J peaks): ``σ·√(12 J / N)`` rms; J is
-     capped at N / 48 (the strongest peaks) so the fit never absorbs more than 1/4 of it.
+     capped at N / 48 (the strongest peaks) so the fit never absorbs more than 1/4 of it, and
+     at :data:`MAX_FIT_PEAKS`, which bounds its memory.
    * ``HpfMethod.RESCALE``: the paper's recipe on the periodic FFT of the high-passed maps:
      flagged coefficients are rescaled (phase kept) so that their summed power equals the
      mean of the bin's unflagged pixels.
@@ -46,7 +47,13 @@ from icgd_core.fft import fft2, fftfreq, ifft2
 from ._grid import as_scan_shape, as_scan_step_A, check_k_invA, maps_to_shifts, shifts_to_maps
 from .lpf import lpf_maps
 
-__all__ = ["HpfMaps", "HpfMethod", "hpf_component", "hpf_maps"]
+__all__ = ["MAX_FIT_PEAKS", "HpfMaps", "HpfMethod", "hpf_component", "hpf_maps"]
+
+MAX_FIT_PEAKS = 32
+"""The most peaks ``HpfMethod.FIT`` fits (the strongest), beside its N / 48 cap: a crystal's
+half-plane holds a few strong reflections inside the band (MoS₂: 3–9), and each fitted peak
+costs about 0.5 kB per scan position (its 12 basis maps, their high-pass and the
+least-squares copies), which :mod:`icgd_core.memory` counts."""
 
 _MAX_FLAG_ROUNDS = 100
 _PAD = 2
@@ -205,7 +212,7 @@ def hpf_maps(
     floor = _ROUNDOFF_POWER * float(np.sum(maps**2))
     if method is HpfMethod.FIT:
         peaks = _detect(high, step, k_cut, t, floor)
-        max_peaks = high[0].size // (4 * 2 * _ENVELOPE_TERMS)
+        max_peaks = min(high[0].size // (4 * 2 * _ENVELOPE_TERMS), MAX_FIT_PEAKS)
         peaks = peaks[:max_peaks]
         out = _fit_and_remove(high, step, k_cut, peaks) if len(peaks) else high
         return HpfMaps(out, peaks)

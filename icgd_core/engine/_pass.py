@@ -35,16 +35,34 @@ _PROBE_BLOCK_ELEMENTS = 1 << 18
 """With the probe fixed: window pixels (B·K²) of shifted probes made at once, ahead of a run
 of one-position batches (one batched FFT instead of one call per position)."""
 
+_RAMP_BLOCK_ELEMENTS = 1 << 16
+"""Complex128 phases ``(B, 2, K)`` (B·2·K elements, 1 MiB) made at a time by :func:`_ramps`:
+the only temporary beside the two ramp arrays it fills (:mod:`icgd_core.memory` copies it)."""
+
 
 def _ramps(fractions: np.ndarray, window_px: int, dtype) -> tuple[np.ndarray, np.ndarray]:
     """1D Fourier ramps ``(N, K)`` per axis that move a window's content by ``+fractions`` px.
 
-    Their outer product is :func:`icgd_core.physics.shift_ramps`.
+    Their outer product is :func:`icgd_core.physics.shift_ramps`. The phases and their
+    exponential are complex128 (then rounded to ``dtype``), made in blocks of positions into one
+    reused buffer of :data:`_RAMP_BLOCK_ELEMENTS`, so the only arrays of ``N`` rows are the two
+    results; each element is what one full-size expression gives, to the bit. The conjugates
+    (the un-shift) are formed where they are used.
     """
+    n = fractions.shape[0]
     freq = fftfreq(window_px)
-    phase = -2j * np.pi * fractions[:, :, None] * freq[None, None, :]
-    ramps = np.exp(phase).astype(dtype)
-    return np.ascontiguousarray(ramps[:, 0]), np.ascontiguousarray(ramps[:, 1])
+    ramp_y = np.empty((n, window_px), dtype)
+    ramp_x = np.empty((n, window_px), dtype)
+    rows = max(1, min(n, _RAMP_BLOCK_ELEMENTS // (2 * window_px)))
+    phase = np.empty((rows, 2, window_px), np.complex128)
+    for first in range(0, n, rows):
+        last = min(first + rows, n)
+        block = phase[: last - first]
+        np.multiply(-2j * np.pi * fractions[first:last, :, None], freq[None, None, :], out=block)
+        np.exp(block, out=block)
+        ramp_y[first:last] = block[:, 0]  # rounded to dtype, as astype rounds
+        ramp_x[first:last] = block[:, 1]
+    return ramp_y, ramp_x
 
 
 class EpiePass:
@@ -74,9 +92,7 @@ class EpiePass:
         self.start_list = win.starts.tolist()
         ramp_y, ramp_x = _ramps(win.fractions, k, cdt)
         self.ramp_y = ramp_y[:, :, None]  # (N, K, 1): broadcasts along x
-        self.ramp_x = ramp_x  # (N, K)
-        self.unramp_y = np.conjugate(self.ramp_y)
-        self.unramp_x = np.conjugate(ramp_x)
+        self.ramp_x = ramp_x  # (N, K); the conjugates (un-shift) are made per batch
         # Per-position views, made once: indexing a list is cheaper than making a view.
         self.ramp_y_rows, self.ramp_x_rows = list(self.ramp_y), list(ramp_x)
         self.amplitude_rows = list(plan.amplitudes)
@@ -249,9 +265,13 @@ class EpiePass:
             np.conjugate(patch, out=aux)
             aux *= chi
             fft2_inplace(aux, forward=True, workers=workers)
-            scaled_x = self.unramp_x[index] * step.astype(plan.real_dtype)[:, None]
+            # The un-shift: the gathered ramps (copies) conjugated in place.
+            scaled_x, unramp_y = self.ramp_x[index], self.ramp_y[index]
+            np.conjugate(scaled_x, out=scaled_x)
+            scaled_x *= step.astype(plan.real_dtype)[:, None]
+            np.conjugate(unramp_y, out=unramp_y)
             unramp = ws.gradient[:size, 0]  # free after the GD sums
-            np.multiply(self.unramp_y[index], scaled_x[:, None, :], out=unramp)
+            np.multiply(unramp_y, scaled_x[:, None, :], out=unramp)
             aux *= unramp
             self.probe_hat += aux.sum(axis=0)
         if self.update_object:

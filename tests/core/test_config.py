@@ -196,6 +196,10 @@ def test_memory_estimate_object_covers_the_engines_grid():
     from icgd_core.memory import estimate_job_memory
 
     assert HALO_PX == 1  # icgd_core.memory's copy
+    from icgd_core.constraints.hpf import MAX_FIT_PEAKS
+    from icgd_core.memory import HPF_MAX_FIT_PEAKS
+
+    assert HPF_MAX_FIT_PEAKS == MAX_FIT_PEAKS  # icgd_core.memory's copy
     for upsample, rotation in ((1, 0.0), (2, 30.0)):
         config = _with("engine", upsample=upsample)
         config = config.model_copy(
