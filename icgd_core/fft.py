@@ -33,7 +33,6 @@ __all__ = [
     "fftshift",
     "idctn",
     "ifft2",
-    "ifftshift",
 ]
 
 Norm = Literal["ortho", "backward"]
@@ -161,13 +160,8 @@ def fftshift(a: np.ndarray, axes: int | tuple[int, ...] = (-2, -1)) -> np.ndarra
     return np.fft.fftshift(a, axes=axes)
 
 
-def ifftshift(a: np.ndarray, axes: int | tuple[int, ...] = (-2, -1)) -> np.ndarray:
-    """The inverse of :func:`fftshift`: the centre of ``axes`` moved to index 0."""
-    return np.fft.ifftshift(a, axes=axes)
-
-
 def fftfreq_grid(shape: tuple[int, int], spacing: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Spatial frequencies ``(ky, kx)`` (cycles per unit of ``spacing``), broadcastable 2D."""
-    ky = np.fft.fftfreq(shape[0], d=spacing)[:, None]
-    kx = np.fft.fftfreq(shape[1], d=spacing)[None, :]
+    ky = fftfreq(shape[0], d=spacing)[:, None]
+    kx = fftfreq(shape[1], d=spacing)[None, :]
     return ky, kx
