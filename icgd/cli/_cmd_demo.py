@@ -56,10 +56,11 @@ QUICK = DemoPlan(
     scan_shape=(20, 20),
     detector_px=48,
     detector_pixel_mrad=1.8975 * 64 / 48,
-    schedule={"A": 20, "B": 100, "C": 130, "final": 10},
-    pieces_every=20,
+    schedule={"A": 10, "B": 60, "C": 80, "final": 10},
+    pieces_every=12,
 )
-"""For the test suite: well under a minute on two cores."""
+"""For the test suite: under a minute on two cores (seed 7: 0.270 Å nominal, conventional GD
+0.025 Å, iCGD 0.0087 Å)."""
 
 FULL = DemoPlan(
     scan_shape=(32, 32),

@@ -30,6 +30,8 @@ from icgd_core.workflow_stages import (
 )
 from icgd_core.workflow_types import RunLog
 
+pytestmark = pytest.mark.slow
+
 SCHEDULE = {"A": 10, "B": 170, "C": 190, "final": 10}
 PLANNED_ENDS = {"stage1": 10, "stage2": 170, "stage3": 190, "stage4": 200}
 

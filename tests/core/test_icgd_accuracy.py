@@ -30,6 +30,8 @@ from icgd_core.simulate import ErrorCase
 from icgd_core.simulate.writer import dataset_from_simulation
 from icgd_core.workflow import reconstruct
 
+pytestmark = pytest.mark.slow
+
 SCHEDULE = {"A": 20, "B": 100, "C": 130, "final": 10}
 FLOOR_A = 0.01
 CASES = list(ErrorCase)
@@ -156,6 +158,7 @@ def test_icgd_beats_conventional_gd_threefold_on_affine_errors(runs, case):
     assert r["icgd"] <= r["gd"] / 3, r
 
 
+@_group(SHARP, ErrorCase.NONE)  # shares the upsampled run of that group
 def test_a_coarse_grid_drifts_on_sharp_columns(runs):
     """Why the sharp specimen is reconstructed upsampled: the measured intensities depend on
     object frequencies up to the detector edge plus the aperture (2.2 1/Å), beyond what a grid

@@ -12,6 +12,8 @@ import subprocess
 import pytest
 from _serve import icgd_command
 
+pytestmark = pytest.mark.slow
+
 _RESIDUALS = re.compile(
     r"^residual_rms_A nominal=(?P<nominal>[0-9.e+-]+) gd=(?P<gd>[0-9.e+-]+) "
     r"icgd=(?P<icgd>[0-9.e+-]+)$",

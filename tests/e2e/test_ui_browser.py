@@ -40,7 +40,7 @@ from icgd.client import Client  # noqa: E402
 from service.settings import Settings  # noqa: E402
 from worker.store import open_store  # noqa: E402
 
-pytestmark = pytest.mark.browser
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 _CHROMIUM_FLAGS = (
     "--headless",
