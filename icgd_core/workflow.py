@@ -441,6 +441,8 @@ def reconstruct(
     plan = EpiePlan(patterns, resolved.engine, geometry=geometry, overwrite=owned)
     del patterns  # owned: they are the plan's amplitudes now
     check_counts(plan.mean_intensity, config, plan.noise_model)
+    if plan.probe_step_note is not None and resume_from is None:
+        message = plan.probe_step_note if message is None else f"{message}; {plan.probe_step_note}"
     ny, nx = dataset.scan_shape
     run = _Run(checkpoint, config, plan, (int(ny), int(nx)), decision)
     stage_name = Stage.STAGE1.value

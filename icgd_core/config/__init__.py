@@ -11,6 +11,7 @@ One module per section (`experiment`, `data`, `engine`, `positions`, `reconstruc
 from icgd_core.config._base import ConfigError
 from icgd_core.config.data import AxisOrder, DataConfig, DataFormat, DetectorTransform
 from icgd_core.config.engine import (
+    PROBE_ELECTRONS,
     UPSAMPLE_AUTO_MAX,
     UPSAMPLE_AUTO_THRESHOLD,
     Device,
@@ -44,6 +45,7 @@ from icgd_core.config.reconstruction import (
 )
 
 __all__ = [
+    "PROBE_ELECTRONS",
     "UPSAMPLE_AUTO_MAX",
     "UPSAMPLE_AUTO_THRESHOLD",
     "AberrationsConfig",

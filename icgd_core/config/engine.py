@@ -8,6 +8,7 @@ from pydantic import Field
 from icgd_core.config._base import _Strict
 
 __all__ = [
+    "PROBE_ELECTRONS",
     "UPSAMPLE_AUTO_MAX",
     "UPSAMPLE_AUTO_THRESHOLD",
     "Device",
@@ -74,13 +75,32 @@ many times their Poisson noise: the Rose criterion of a detectable signal (see
 :attr:`EngineConfig.upsample`)."""
 
 
+PROBE_ELECTRONS = 3.5e5
+"""Default of :attr:`EngineConfig.probe_electrons`. Measured on the shared MoS2 files from the
+truth with the noise-free object and plain GD: at 9000 electrons per pattern (1e5 e/Å²) a
+step of 0.2 (the probe averaging about 80 000 electrons) contracted the scan by 0.2 % per 100
+passes, steadily, and 0.05 (350 000 electrons) did not, nor did a fixed probe; at 90 000
+electrons (1e6 e/Å²) 0.2 (810 000) converges. Below ``PROBE_ELECTRONS / 9`` electrons per
+pattern (39 000) the step falls below 0.2."""
+
+
 class EngineConfig(_Strict):
     """The ePIE engine."""
 
     alpha: Annotated[float, Field(gt=0, le=2)] = 1.0
     """ePIE object step size α; (0, 2]."""
     beta: Annotated[float, Field(ge=0, le=2)] = 0.2
-    """ePIE probe step size β; 0 keeps the probe fixed; [0, 2] (dense scans want ≤ 0.25)."""
+    """ePIE probe step size β; 0 keeps the probe fixed; [0, 2] (dense scans want ≤ 0.25). On
+    counted data the step while positions move may be smaller (:attr:`probe_electrons`)."""
+    probe_electrons: Annotated[float, Field(gt=0, le=1e12)] | None = PROBE_ELECTRONS
+    """Fewest electrons the sequential probe update averages over while GD moves the
+    positions, on counted data; none = ``beta`` throughout. ePIE's probe is an exponential
+    average of per-position estimates with weight β, so it holds the shot noise of about
+    ``(2 − β) / β`` patterns, which then steers the next positions' shifts (on dose-limited data
+    the scan contracts through a long stage 2, see :data:`PROBE_ELECTRONS`). With ``C``
+    electrons per pattern the step becomes ``min(beta, 2C / (C + probe_electrons))`` in the
+    stages that move the positions; stage 1 keeps ``beta``. ``update = simultaneous`` (which
+    sums the probe update over each batch) and uncounted data keep ``beta``. (0, 1e12]."""
     probe_update_start: Annotated[int, Field(ge=0)] = 1
     """First iteration at which the probe is updated."""
     batch_size: Annotated[int, Field(ge=1, le=65536)] | None = None

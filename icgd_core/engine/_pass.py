@@ -109,7 +109,8 @@ class EpiePass:
         object_step = plan.alpha / max(float(np.max(np.abs(state.probe))) ** 2, self.tiny)
         self.scale = object_step if (update_object or update_probe) else 1.0
         self.scale_real = rdt.type(self.scale)
-        self.probe_step = plan.beta / self.scale  # × 1 / max|O_i|² per position
+        beta = plan.beta_moving if gd else plan.beta
+        self.probe_step = beta / self.scale  # × 1 / max|O_i|² per position
         n = plan.n_positions
         # Raw sums of 2g (see gradient.py); every position's rows, when GD runs (else empty).
         self.num = np.zeros((n if gd else 0, 2), rdt)

@@ -125,6 +125,29 @@ def _plan_arrays(config: EngineConfig) -> ArrayModule:
     return arrays
 
 
+def _probe_step_follows_counts(config: EngineConfig) -> bool:
+    """Whether the probe step may follow the counts (:attr:`EngineConfig.probe_electrons`)."""
+    return (config.probe_electrons is not None and config.beta > 0
+            and config.update is UpdateMode.SEQUENTIAL)
+
+
+def _probe_step(config: EngineConfig, counted: bool,
+                electrons_per_pattern: float) -> tuple[float, str | None]:
+    """The sequential probe step β for these data, and why it is below ``beta`` (or none)."""
+    beta = float(config.beta)
+    electrons = config.probe_electrons
+    if electrons is None or not (counted and _probe_step_follows_counts(config)):
+        return beta, None
+    capped = 2 * electrons_per_pattern / (electrons_per_pattern + electrons)
+    if capped >= beta:
+        return beta, None
+    return capped, (
+        f"engine.probe_electrons: the probe step is {capped:.3g} instead of {beta:g}, so that "
+        f"the probe averages {electrons:.3g} electrons at {electrons_per_pattern:.3g} per "
+        "pattern"
+    )
+
+
 def _resolve_noise_model(model: NoiseModel, counted: bool) -> NoiseModel:
     """``auto`` becomes ``poisson`` for whole-number (counted) intensities, else ``amplitude``."""
     if model is NoiseModel.AUTO:
@@ -201,7 +224,7 @@ class EpiePlan:
         amplitudes = patterns if in_place else np.empty(patterns.shape, self.real_dtype)
         total = 0.0
         bad: list[int] = []
-        counted = config.noise_model is NoiseModel.AUTO
+        counted = config.noise_model is NoiseModel.AUTO or _probe_step_follows_counts(config)
         for first in range(0, patterns.shape[0], _CHUNK_PATTERNS):
             chunk = slice(first, first + _CHUNK_PATTERNS)
             finite = np.isfinite(patterns[chunk]).all(axis=(1, 2))
@@ -232,6 +255,10 @@ class EpiePlan:
         self.intensity_floor = POISSON_FLOOR_FRACTION * total / amplitudes.size
         self.alpha = float(config.alpha)
         self.beta = float(config.beta)
+        """The probe step while the positions are fixed."""
+        self.beta_moving, self.probe_step_note = _probe_step(config, counted,
+                                                             total / patterns.shape[0])
+        """The probe step while GD moves the positions (:attr:`EngineConfig.probe_electrons`)."""
         self.workers = int(config.workers) if config.workers is not None else default_workers()
         self.upsample = _plan_upsample(config, geometry, patterns.shape[1])
         detector = patterns.shape[1]

@@ -7,8 +7,9 @@ probe's drift. Ground truth from the simulator's mixture (16 × 16 raster at 0.3
 columns σ 0.15 Å on a 2× exit-wave grid, 200 Å defocus, 1e5 e/Å² = 9000 electrons per
 position, seed 7; A 10 / B 60 / C 80 / final 10; calibration off). Measured: the nominal
 raster's error is 0.262 Å RMS, of which the affine part is 0.122 Å; refining the probe in
-stage 2 grows the affine part to 0.31 Å (worse than doing nothing), holding it brings it to
-0.07 Å.
+stage 2 with the full step (β = 0.2) grew the affine part to 0.31 Å (worse than doing
+nothing); with the step capped by the counts (``engine.probe_electrons``, 0.050 here) refining
+it ends at 0.063 Å and holding it at 0.035 Å.
 
 The assertions are the issue's "never worse", for the whole error and for its affine part: the
 class the constraint pools must end closer to the truth than the nominal raster.
@@ -50,10 +51,11 @@ def defocused():
     return sim, dataset_from_simulation(sim)
 
 
-def _run(sim, dataset, probe: ProbeDuringAffine):
+def _run(sim, dataset, probe: ProbeDuringAffine, **engine):
     base = sim.to_config().model_dump(mode="json")
     base.update(schedule=SCHEDULE, calibration={"enabled": False}, mode="icgd")
     base["affine"]["probe"] = probe.value
+    base["engine"].update(engine)
     messages: list[str] = []
     config = ReconstructionConfig.model_validate(base)
     result = reconstruct(dataset, config,
@@ -74,9 +76,14 @@ def test_a_defocused_probe_is_held_and_the_scan_scale_stays_put(defocused):
     assert _rms_A(held.positions_final_A - true) < start
     assert _affine_part_A(held.positions_final_A - true, nominal) < start_affine
 
-    # The failure the hold prevents: refined in stage 2, the probe drags the scale along.
-    _, refined, _ = _run(sim, dataset, ProbeDuringAffine.REFINE)
+    # The failure the hold prevents: refined in stage 2 with the full step β = 0.2 (the probe
+    # averaging the noise of about 9 patterns), the probe drags the scale along.
+    _, refined, _ = _run(sim, dataset, ProbeDuringAffine.REFINE, probe_electrons=None)
     assert _affine_part_A(refined.positions_final_A - true, nominal) > start_affine
+    # The probe step that follows the counts (0.050 here, engine.probe_electrons) prevents it
+    # on its own; the hold still ends closer (0.035 against 0.063 Å of affine part).
+    _, capped, _ = _run(sim, dataset, ProbeDuringAffine.REFINE)
+    assert _affine_part_A(capped.positions_final_A - true, nominal) < start_affine
 
 
 def test_auto_holds_only_a_defocused_probe_on_counted_data(defocused):
