@@ -4,10 +4,11 @@ Each test module runs on one worker, so that its module and session fixtures (se
 simulations, cached reconstructions) are built once; a module that marks its own
 ``xdist_group`` (the accuracy suite, by specimen and error class) is shared finer.
 
-Groups with a ``slow`` test are handed out first (``--dist loadgroup`` gives a free worker
-the next group in collection order): the long ones then overlap each other and the short
-ones fill in at the end, instead of one long group running alone while the other workers
-idle.
+Groups with a ``slow`` test are handed out first (with ``--no-loadscope-reorder`` in
+pyproject.toml a free worker gets the next group in collection order; xdist's default order,
+the groups with most tests first, left the long single-test groups for the end): the long
+ones then overlap each other and the short ones fill in at the end, instead of one long group
+running alone while the other workers idle.
 """
 
 import pytest
