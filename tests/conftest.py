@@ -14,16 +14,15 @@ running alone while the other workers idle.
 import pytest
 
 
-def _group(item: pytest.Item) -> str:
-    marker = next(item.iter_markers("xdist_group"), None)
-    if marker is None:
-        return item.nodeid.split("::", 1)[0]
-    return str(marker.kwargs.get("name", marker.args[0] if marker.args else "default"))
-
-
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    group: dict[str, str] = {}
     for item in items:
-        if next(item.iter_markers("xdist_group"), None) is None:
-            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
-    slow_groups = {_group(item) for item in items if next(item.iter_markers("slow"), None)}
-    items.sort(key=lambda item: _group(item) not in slow_groups)  # stable: slow groups first
+        marker = next(item.iter_markers("xdist_group"), None)
+        if marker is None:
+            name = item.nodeid.split("::", 1)[0]
+            item.add_marker(pytest.mark.xdist_group(name))
+        else:
+            name = str(marker.kwargs.get("name", marker.args[0] if marker.args else "default"))
+        group[item.nodeid] = name
+    slow = {group[item.nodeid] for item in items if next(item.iter_markers("slow"), None)}
+    items.sort(key=lambda item: group[item.nodeid] not in slow)  # stable: slow groups first

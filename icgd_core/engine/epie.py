@@ -136,7 +136,7 @@ def _probe_step(config: EngineConfig, counted: bool,
     """The sequential probe step β for these data, and why it is below ``beta`` (or none)."""
     beta = float(config.beta)
     electrons = config.probe_electrons
-    if electrons is None or not (counted and _probe_step_follows_counts(config)):
+    if not counted or electrons is None or not _probe_step_follows_counts(config):
         return beta, None
     capped = 2 * electrons_per_pattern / (electrons_per_pattern + electrons)
     if capped >= beta:
@@ -257,7 +257,7 @@ class EpiePlan:
         self.beta = float(config.beta)
         """The probe step while the positions are fixed."""
         self.beta_moving, self.probe_step_note = _probe_step(config, counted,
-                                                             total / patterns.shape[0])
+                                                             self.mean_intensity)
         """The probe step while GD moves the positions (:attr:`EngineConfig.probe_electrons`)."""
         self.workers = int(config.workers) if config.workers is not None else default_workers()
         self.upsample = _plan_upsample(config, geometry, patterns.shape[1])
