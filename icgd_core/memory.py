@@ -127,12 +127,11 @@ def ramp_bytes_per_pixel(complex_item: int) -> int:
 def _sequential_buffers(capacity: int, window: int, detector: int, complex_item: int,
                         real_item: int) -> int:
     """The sequential pass's preallocated work arrays (``icgd_core.engine._workspace``) for
-    batches of ``capacity`` windows, and one position's contiguous patch and 2D ramp."""
-    halo = window + 2 * _HALO_PX
-    per_window = complex_item * (halo * halo + 3 * window * window + 4 * window * halo)
-    upsampled = 2 * window * window if window > detector else 0  # window factor, real buffer
-    per_window += real_item * (2 * detector * detector + upsampled)
-    return capacity * per_window + 2 * window * window * complex_item
+    batches of ``capacity`` windows: shifted probes, exit waves and probe updates, and with
+    upsampling the window-sized modulus factor."""
+    per_window = 3 * complex_item * window * window
+    per_window += real_item * (window * window if window > detector else 1)
+    return capacity * per_window
 
 
 def _simultaneous_buffers(capacity: int, window: int, detector: int, complex_item: int,

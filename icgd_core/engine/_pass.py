@@ -1,33 +1,30 @@
 """The arithmetic of one ePIE pass (:mod:`.epie`): per-position and per-batch kernels.
 
 :class:`EpiePass` holds the working set of one pass (object copy, probe spectrum, Fourier
-ramps, the plan's work buffers and fixed views of them) and runs its batches in order.
+ramps, the plan's work buffers) and runs its batches in order.
 
 Cost per position (``K × K`` windows): four FFTs with the probe update (shifted probe, exit
 wave there and back, un-shifting the probe update), three without. Four is the least for an
 exact sequential probe update: the next position's shifted probe ``S_f'[P + S₋f[Δ]]`` moves
-the update by the sub-pixel ``f' − f``, a Fourier pair per position. What this module saves is
-the rest, which in a dense scan (one position per batch) is mostly call overhead: the FFTs skip
-``scipy.fft``'s dispatch (:func:`icgd_core.fft.fft2_inplace`); a position works on contiguous
-copies of its patch (an operation on a strided window loops per row) with one 2D ramp that
-serves the shift and, conjugated, the un-shift; the object step rides on the real modulus
-factor, not on the complex ``χ``; both central differences of the object gradient are one
-subtraction; and with the probe fixed the shifted probes of consecutive one-position batches
-are made ahead by batched FFTs (:data:`_PROBE_BLOCK_ELEMENTS`). :meth:`EpiePass.single` and
-:meth:`EpiePass.batch` round alike: with the probe fixed, a pass split into batches of one
-gives the object of the same pass in larger batches to the bit.
+the update by the sub-pixel ``f' − f``, a Fourier pair per position. Everything else is five
+fused loops over the window (:mod:`._kernels`: the shifted spectrum, the exit wave read from
+the object in place, the modulus step with its error, the EQ5 sums, both updates, and the
+un-shifted probe update), so in a dense scan (one position per batch) the FFTs are most of
+the time; the FFTs skip ``scipy.fft``'s dispatch (:func:`icgd_core.fft.fft2_inplace`); with
+the probe fixed the shifted probes of consecutive one-position batches are made ahead by
+batched FFTs (:data:`_PROBE_BLOCK_ELEMENTS`). :meth:`EpiePass.single` and
+:meth:`EpiePass.batch` run the same loops per window: with the probe fixed, a pass split into
+batches of one gives the object of the same pass in larger batches to the bit.
 """
 
 from collections.abc import Sequence
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 
+from icgd_core.config import NoiseModel
 from icgd_core.fft import fft2_inplace, fftfreq
 
-from .gradient import gradient_terms
-from .grid import HALO_PX
-from .noise import modulus_factor
+from . import _kernels as kernels
 
 __all__ = ["EpiePass"]
 
@@ -66,13 +63,12 @@ def _ramps(fractions: np.ndarray, window_px: int, dtype) -> tuple[np.ndarray, np
 
 
 class EpiePass:
-    """The working set of one pass: object copy, probe spectrum, ramps, buffers and views.
+    """The working set of one pass: object copy, probe spectrum, ramps and buffers.
 
     :meth:`single` handles a batch of one position (every batch of a dense scan) on fixed
-    views with scalar step sizes; :meth:`batch` handles several at once with gathers and
-    scatters. Both do the same arithmetic (:mod:`.epie`). ``χ`` is computed already multiplied
-    by the object step ``α / max|P|²`` (``scale``); the EQ5 sums are rescaled in
-    :meth:`finish`.
+    buffers; :meth:`batch` handles several at once with batched FFTs. Both do the same
+    arithmetic (:mod:`.epie`, :mod:`._kernels`). ``χ`` is computed already multiplied by the
+    object step ``α / max|P|²`` (``scale``); the EQ5 sums are rescaled in :meth:`finish`.
     """
 
     def __init__(self, plan, state, win, capacity: int, *, update_object: bool,
@@ -87,44 +83,48 @@ class EpiePass:
         if update_object:
             self.obj = np.array(state.object, dtype=cdt, order="C", copy=True)
         else:
-            self.obj = np.asarray(state.object, dtype=cdt)
-        self.starts = win.starts
-        self.start_list = win.starts.tolist()
-        ramp_y, ramp_x = _ramps(win.fractions, k, cdt)
-        self.ramp_y = ramp_y[:, :, None]  # (N, K, 1): broadcasts along x
-        self.ramp_x = ramp_x  # (N, K); the conjugates (un-shift) are made per batch
+            self.obj = np.ascontiguousarray(state.object, dtype=cdt)
+        self.starts = np.ascontiguousarray(win.starts, dtype=np.intp)
+        self.start_list = self.starts.tolist()
+        self.ramp_y, self.ramp_x = _ramps(win.fractions, k, cdt)  # (N, K) each
         # Per-position views, made once: indexing a list is cheaper than making a view.
-        self.ramp_y_rows, self.ramp_x_rows = list(self.ramp_y), list(ramp_x)
+        self.ramp_y_rows, self.ramp_x_rows = list(self.ramp_y), list(self.ramp_x)
+        self.amplitudes = plan.amplitudes
         self.amplitude_rows = list(plan.amplitudes)
         self.probe_hat = np.array(state.probe, dtype=cdt, order="C", copy=True)
         fft2_inplace(self.probe_hat, forward=True, workers=1)
         self.probe_input = state.probe
         self.tiny = float(np.finfo(rdt).tiny)
-        # The detector's pixels in the window (an upsampled model), as an index of its last two
-        # axes; none when the window is the detector.
-        index = plan.measured_index
-        self.measured = None if plan.upsample == 1 else (..., index[:, None], index[None, :])
+        self.real = rdt.type
+        # The detector's pixels along each window axis (all of them unless upsampled).
+        self.detector_index = (np.arange(k, dtype=np.intp) if plan.upsample == 1
+                               else np.ascontiguousarray(plan.measured_index, dtype=np.intp))
+        model = plan.noise_model
+        if model is NoiseModel.AMPLITUDE:
+            self.poisson, floor = False, plan.modulus_floor
+        elif model is NoiseModel.POISSON:
+            self.poisson, floor = True, plan.intensity_floor
+        else:
+            raise ValueError(f"unknown noise model {model!r}; use a member of NoiseModel")
+        self.floor = self.real(floor)
         # ePIE's object step α / max|P|², with the probe's peak at the start of the pass; χ
         # carries it whenever something is updated (the EQ5 sums are divided by it again).
         object_step = plan.alpha / max(float(np.max(np.abs(state.probe))) ** 2, self.tiny)
         self.scale = object_step if (update_object or update_probe) else 1.0
-        self.scale_real = rdt.type(self.scale)
+        self.scale_real = self.real(self.scale)
         beta = plan.beta_moving if gd else plan.beta
         self.probe_step = beta / self.scale  # × 1 / max|O_i|² per position
         n = plan.n_positions
         # Raw sums of 2g (see gradient.py); every position's rows, when GD runs (else empty).
-        self.num = np.zeros((n if gd else 0, 2), rdt)
-        self.den = np.zeros((n if gd else 0, 2), rdt)
-        self.num_rows = list(self.num)
-        self.den_rows = list(self.den.reshape(-1, 2, 1, 1))
+        self.num = np.zeros((n if gd else 0, 2), np.float64)
+        self.den = np.zeros((n if gd else 0, 2), np.float64)
+        self.num_rows, self.den_rows = list(self.num), list(self.den)
         self.residual_sum = 0.0
         self.block = max(1, min(plan.max_batch, _PROBE_BLOCK_ELEMENTS // (k * k)))
         if not update_probe:
             capacity = max(capacity, self.block)
         self.ws = plan._workspace_for(capacity)
-        kh = k + 2 * HALO_PX
-        self.halo_windows = sliding_window_view(self.obj, (kh, kh))
-        self.object_windows = sliding_window_view(self.obj, (k, k), writeable=update_object)
+        self.peaks = np.zeros(capacity, np.float64)
 
     def run(self, batches: Sequence[np.ndarray]) -> None:
         """Every batch in order. With the probe fixed, the shifted probes of each run of
@@ -156,130 +156,83 @@ class EpiePass:
         if len(run) == 1:
             self.single(run[0], None)
             return
-        size = len(run)
         index = np.asarray(run, dtype=np.intp)
-        probes = self.ws.probe[:size]
-        self._shift_probes(index, probes, self.ws.aux[:size])
+        probes = self.ws.probe[: len(run)]
+        self._shift_probes(index, probes)
         for slot, i in enumerate(run):
             self.single(i, probes[slot])
 
-    def _shift_probes(self, index: np.ndarray, out: np.ndarray, scratch: np.ndarray) -> None:
+    def _shift_probes(self, index: np.ndarray, out: np.ndarray) -> None:
         """Shifted probes ``P_s`` of the positions ``index`` into ``out`` ``(B, K, K)``, as
-        :meth:`single` makes them (2D ramp first: the same rounding); ``scratch`` alike."""
-        np.multiply(self.ramp_y[index], self.ramp_x[index][:, None, :], out=scratch)
-        np.multiply(self.probe_hat, scratch, out=out)
+        :meth:`single` makes them."""
+        kernels.shift_spectra(self.probe_hat, self.ramp_y, self.ramp_x, index, out)
         fft2_inplace(out, forward=False, workers=self.plan.fft_workers(index.size))
 
-    def _modulus_step(self, wave, amplitude, modulus, residual, factor) -> None:
-        """``Ψ`` (``wave``) → ``Ψ f · scale``, the Fourier-space correction; adds to the error.
-
-        ``modulus``, ``residual`` and ``amplitude`` are the detector's pixels; ``factor`` is
-        ``residual`` itself, or (upsampling) the window-sized factor, zero off the detector.
-        """
-        plan = self.plan
-        measured = self.measured
-        np.abs(wave if measured is None else wave[measured], out=modulus)
-        np.subtract(amplitude, modulus, out=residual)  # √I − |Ψ|
-        self.residual_sum += float(np.vdot(residual, residual))
-        modulus_factor(amplitude, modulus, residual, model=plan.noise_model,
-                       modulus_floor=plan.modulus_floor, intensity_floor=plan.intensity_floor)
-        np.multiply(residual, self.scale_real, out=residual)
-        if measured is not None:
-            factor[measured] = residual
-        np.multiply(wave, factor, out=wave)
-
     def single(self, i: int, shifted: np.ndarray | None) -> None:
-        """One position: the arithmetic of :meth:`batch` on fixed, contiguous buffers, steps
-        as scalars, with as few NumPy calls as it takes (at 64² their overhead rivals the
-        arithmetic, and an operation on a strided window costs a loop per row).
+        """One position, on the workspace's first window, with as few calls as it takes (at 64²
+        a call's overhead rivals the arithmetic).
 
         ``shifted``: the position's shifted probe made ahead (probe fixed), or none to make it.
         """
-        k = self.k
         y, x = self.start_list[i]
         ws = self.ws
-        wave, aux, patch = ws.wave1, ws.aux1, ws.patch1
-        np.copyto(ws.halo1, self.obj[y - HALO_PX : y + k + HALO_PX, x - HALO_PX : x + k + HALO_PX])
-        np.copyto(patch, ws.halo_window1)  # the object before this position, contiguous
-        ramp = ws.ramp1
+        wave, obj = ws.wave1, self.obj
         if shifted is None:
             probe = ws.probe1
-            np.multiply(self.ramp_y_rows[i], self.ramp_x_rows[i], out=ramp)  # the 2D ramp
-            np.multiply(self.probe_hat, ramp, out=probe)
+            kernels.shift_spectrum(self.probe_hat, self.ramp_y_rows[i], self.ramp_x_rows[i],
+                                   probe)
             fft2_inplace(probe, forward=False)  # P_s
         else:
             probe = shifted
-        np.multiply(probe, patch, out=wave)
+        kernels.exit_wave(probe, obj, y, x, wave)
         fft2_inplace(wave, forward=True)  # Ψ
-        self._modulus_step(wave, self.amplitude_rows[i], ws.modulus1, ws.residual1, ws.factor1)
+        self.residual_sum += kernels.modulus_step(
+            wave, self.amplitude_rows[i], ws.factor1, self.detector_index, self.poisson,
+            self.floor, self.scale_real)
         fft2_inplace(wave, forward=False)  # χ · scale
         if self.gd:
-            np.subtract(ws.ahead1, ws.behind1, out=ws.difference1_rows)  # both axes at once
-            np.multiply(ws.difference1, probe, out=ws.gradient1)  # 2 g, both axes
-            # Re Σ conj(a) b is the dot product of the (re, im) float views.
-            np.matmul(ws.gradient1_rows, ws.wave1_floats, out=self.num_rows[i])
-            np.matmul(ws.gradient1_lhs, ws.gradient1_rhs, out=self.den_rows[i])
+            kernels.gd_sums(obj, y, x, probe, wave, self.num_rows[i], self.den_rows[i])
         # Both updates use the estimates from before this position.
-        if self.update_probe:
-            np.conjugate(patch, out=aux)
-            peak = float(np.abs(aux, out=ws.window_real1).max())
-            np.multiply(aux, wave, out=aux)
-            fft2_inplace(aux, forward=True)
-            if shifted is not None:  # the ramp was made ahead: make it here
-                np.multiply(self.ramp_y_rows[i], self.ramp_x_rows[i], out=ramp)
-            np.conjugate(ramp, out=ramp)
-            np.multiply(aux, ramp, out=aux)  # un-shifted
-            np.multiply(aux, self.probe_step / max(peak * peak, self.tiny), out=aux)
-            np.add(self.probe_hat, aux, out=self.probe_hat)
         if self.update_object:
-            np.conjugate(probe, out=probe)
-            np.multiply(probe, wave, out=probe)
-            np.add(patch, probe, out=patch)
-            np.copyto(self.obj[y : y + k, x : x + k], patch)
+            peak = kernels.update_windows(obj, y, x, probe, wave, ws.aux1, self.update_probe)
+        elif self.update_probe:
+            peak = kernels.probe_update(obj, y, x, wave, ws.aux1)
+        if self.update_probe:
+            fft2_inplace(ws.aux1, forward=True)
+            kernels.unshift_add(self.probe_hat, ws.aux1, self.ramp_y_rows[i],
+                                self.ramp_x_rows[i], self.real(self._probe_step(peak)))
+
+    def _probe_step(self, peak: float) -> float:
+        """β / scale / max|O_i|² for a window whose ``max |O|²`` is ``peak``."""
+        return self.probe_step / max(peak, self.tiny)
 
     def batch(self, index: np.ndarray) -> None:
-        """Several positions whose windows do not overlap, at once."""
+        """Several positions whose windows (with their halo) do not overlap, at once."""
         size = index.size
-        plan = self.plan
-        sy, sx = self.starts[index, 0], self.starts[index, 1]
-        halo = self.halo_windows[sy - HALO_PX, sx - HALO_PX]  # a copy: the object before
-        patch = halo[:, HALO_PX:-HALO_PX, HALO_PX:-HALO_PX]
-        ws = self.ws
+        index = np.ascontiguousarray(index, dtype=np.intp)
+        plan, ws, obj = self.plan, self.ws, self.obj
         probe, wave, aux = ws.probe[:size], ws.wave[:size], ws.aux[:size]
-        self._shift_probes(index, probe, aux)  # P_s
+        self._shift_probes(index, probe)  # P_s
         workers = plan.fft_workers(size)
-        np.multiply(probe, patch, out=wave)
+        kernels.exit_waves(probe, obj, self.starts, index, wave)
         fft2_inplace(wave, forward=True, workers=workers)  # Ψ
-        self._modulus_step(wave, plan.amplitudes[index], ws.modulus[:size], ws.residual[:size],
-                           ws.factor[:size])
-        fft2_inplace(wave, forward=False, workers=workers)
-        chi = wave  # (ψ' − ψ) · scale
+        self.residual_sum += kernels.modulus_steps(
+            wave, self.amplitudes, ws.factor[:size], index, self.detector_index, self.poisson,
+            self.floor, self.scale_real)
+        fft2_inplace(wave, forward=False, workers=workers)  # χ · scale
         if self.gd:
-            num, den = gradient_terms(halo, probe, chi, ws.difference[:size],
-                                      ws.gradient[:size])
-            self.num[index] = 2 * num  # keep the raw sums of 2g, as single() does
-            self.den[index] = 4 * den
-        if self.update_probe:
-            patch_modulus = np.abs(patch, out=ws.window_real[:size])
-            peak = patch_modulus.reshape(size, -1).max(axis=1).astype(np.float64) ** 2
-            step = self.probe_step / np.maximum(peak, self.tiny)
-            np.conjugate(patch, out=aux)
-            aux *= chi
-            fft2_inplace(aux, forward=True, workers=workers)
-            # The un-shift: the gathered ramps (copies) conjugated in place.
-            scaled_x, unramp_y = self.ramp_x[index], self.ramp_y[index]
-            np.conjugate(scaled_x, out=scaled_x)
-            scaled_x *= step.astype(plan.real_dtype)[:, None]
-            np.conjugate(unramp_y, out=unramp_y)
-            unramp = ws.gradient[:size, 0]  # free after the GD sums
-            np.multiply(unramp_y, scaled_x[:, None, :], out=unramp)
-            aux *= unramp
-            self.probe_hat += aux.sum(axis=0)
+            kernels.gd_sums_batch(obj, self.starts, index, probe, wave, self.num, self.den)
+        peaks = self.peaks[:size]
         if self.update_object:
-            np.conjugate(probe, out=probe)
-            probe *= chi
-            probe += patch
-            self.object_windows[sy, sx] = probe
+            kernels.update_windows_batch(obj, self.starts, index, probe, wave, aux,
+                                         self.update_probe, peaks)
+        elif self.update_probe:
+            kernels.probe_updates(obj, self.starts, index, wave, aux, peaks)
+        if self.update_probe:
+            fft2_inplace(aux, forward=True, workers=workers)
+            steps = np.array([self._probe_step(p) for p in peaks.tolist()], plan.real_dtype)
+            kernels.unshift_add_batch(self.probe_hat, aux, self.ramp_y, self.ramp_x, index,
+                                      steps)
 
     def finish(self):
         """(object, probe, Σ(|Ψ| − √I)², EQ5 numerators, denominators) of the pass."""
@@ -290,6 +243,6 @@ class EpiePass:
             probe = self.probe_input
         num = den = None
         if self.gd:  # the sums were of 2g (and χ of χ · scale): rescale to g and χ
-            num = self.num.astype(np.float64) * (0.5 / self.scale)
-            den = self.den.astype(np.float64) * 0.25
+            num = self.num * (0.5 / self.scale)
+            den = self.den * 0.25
         return self.obj, probe, self.residual_sum, num, den

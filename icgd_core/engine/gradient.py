@@ -12,6 +12,9 @@ import numpy as np
 
 from icgd_core.config import PositionsConfig
 
+from ._kernels import gd_sums
+from .grid import HALO_PX
+
 __all__ = ["gd_step", "gradient_terms"]
 
 _DENOMINATOR_FLOOR = 1e-4
@@ -22,34 +25,18 @@ def gradient_terms(
     object_halo: np.ndarray,
     probe_shifted: np.ndarray,
     chi: np.ndarray,
-    difference: np.ndarray,
-    gradient: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Numerator ``Re Σ conj(g) χ`` and denominator ``Σ|g|²`` of EQ5, each ``(B, 2)`` (y, x).
 
-    ``object_halo``: C-contiguous ``(B, K+2, K+2)`` object patches with a one-pixel halo;
-    ``probe_shifted`` and ``chi``: C-contiguous ``(B, K, K)``. Work buffers (overwritten), both
-    C-contiguous complex: ``difference`` ``(B, 2, K, K+2)`` and ``gradient`` ``(B, 2, K, K)``.
+    ``object_halo``: ``(B, K+2, K+2)`` object patches with a one-pixel halo; ``probe_shifted``
+    and ``chi``: ``(B, K, K)``, all of one complex dtype. The sums are the sequential pass's
+    (:func:`._kernels.gd_sums`, accumulated in float64).
     """
-    b, kh, _ = object_halo.shape
-    k = kh - 2
-    length = k * kh
-    flat = object_halo.reshape(b, kh * kh)
-    rows = difference.reshape(b, 2, length)
-    # Central differences on the flattened halo: rows 1..K of the halo, all columns, are one
-    # contiguous run, so each difference is one contiguous subtraction; the window's columns
-    # are columns 1..K of the result.
-    for axis, step in enumerate((kh, 1)):
-        ahead = flat[:, kh + step : kh + step + length]
-        behind = flat[:, kh - step : kh - step + length]
-        np.subtract(ahead, behind, out=rows[:, axis])
-    np.multiply(difference[..., 1:-1], probe_shifted[:, None], out=gradient)  # 2 g
-    # Re Σ conj(a) b is the dot product of the interleaved (re, im) float views.
-    g = gradient.reshape(b, 2, k * k).view(gradient.real.dtype)
-    c = chi.reshape(b, k * k).view(chi.real.dtype)
-    num = np.matmul(g, c[:, :, None])[:, :, 0]
-    den = np.einsum("bij,bij->bi", g, g)
-    return num.astype(np.float64) * 0.5, den.astype(np.float64) * 0.25
+    b = object_halo.shape[0]
+    num, den = np.empty((b, 2)), np.empty((b, 2))
+    for i in range(b):
+        gd_sums(object_halo[i], HALO_PX, HALO_PX, probe_shifted[i], chi[i], num[i], den[i])
+    return num * 0.5, den * 0.25
 
 
 def gd_step(num: np.ndarray, den: np.ndarray, config: PositionsConfig) -> np.ndarray:

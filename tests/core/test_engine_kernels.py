@@ -1,5 +1,6 @@
 """The engine's fast paths against independent references: the in-place FFT entry point, the
-fixed-probe pass (shifted probes made ahead in blocks), and the field named by its errors."""
+fixed-probe pass (shifted probes made ahead in blocks), the fused modulus step, and the field
+named by its errors."""
 
 import dataclasses
 
@@ -8,7 +9,7 @@ import pytest
 import scipy.fft
 from test_engine import _reference_pass, _sparse_problem
 
-from icgd_core.config import ConfigError, Device, EngineConfig, PositionsConfig
+from icgd_core.config import ConfigError, Device, EngineConfig, NoiseModel, PositionsConfig
 from icgd_core.engine import (
     HALO_PX,
     EpiePlan,
@@ -17,6 +18,8 @@ from icgd_core.engine import (
     make_batches,
     windows,
 )
+from icgd_core.engine import _kernels as kernels
+from icgd_core.engine.noise import modulus_factor
 from icgd_core.fft import fft2_inplace
 
 
@@ -104,3 +107,37 @@ def test_engine_config_errors_name_their_field(sparse):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")) as raised:
         EpiePlan(patterns, EngineConfig(device=Device.GPU))
     assert raised.value.field == field
+
+
+@pytest.mark.parametrize("model", [NoiseModel.AMPLITUDE, NoiseModel.POISSON])
+@pytest.mark.parametrize("window", [16, 32], ids=["detector-window", "upsampled-window"])
+def test_fused_modulus_step_equals_the_noise_model_factor(model, window):
+    """The sequential pass's one-loop modulus step against :func:`modulus_factor` in NumPy:
+    the detector's frequencies of ``Ψ`` scaled by ``f · scale``, the others (upsampling) set
+    to zero, the error ``Σ(√I − |Ψ|)²``; and it reads no pixel beyond the detector's."""
+    detector = 16
+    rng = np.random.default_rng(7)
+    wave = (rng.normal(size=(window, window)) + 1j * rng.normal(size=(window, window)))
+    wave = wave.astype(np.complex64)
+    wave[0, 0] = 0  # a dark model pixel: the floors keep it finite
+    amplitude = np.abs(rng.normal(size=(detector, detector))).astype(np.float32)
+    index = np.mod(np.round(np.fft.fftfreq(detector) * detector).astype(np.intp), window)
+    floor, scale = np.float32(0.05), np.float32(0.7)
+
+    psi = wave[np.ix_(index, index)].astype(np.complex128)
+    modulus = np.abs(psi)
+    residual = amplitude - modulus
+    expected_error = float(np.sum(residual**2))
+    factor = residual.copy()
+    modulus_factor(amplitude.astype(np.float64), modulus.copy(), factor, model=model,
+                   modulus_floor=float(floor), intensity_floor=float(floor))
+    expected = np.zeros((window, window), np.complex128)
+    expected[np.ix_(index, index)] = psi * factor * float(scale)
+
+    work = wave.copy()
+    factors = np.zeros((window, window) if window > detector else (1, 1), np.float32)
+    error = kernels.modulus_step(work, amplitude, factors, index, model is NoiseModel.POISSON,
+                                 floor, scale)
+    assert error == pytest.approx(expected_error, rel=1e-5)
+    np.testing.assert_allclose(work, expected, rtol=1e-5, atol=1e-6 * np.abs(expected).max())
+    assert np.isfinite(work).all()

@@ -142,10 +142,7 @@ def test_gradient_terms_match_a_direct_evaluation():
     probe = rng.normal(size=(b, k, k)) + 1j * rng.normal(size=(b, k, k))
     chi = rng.normal(size=(b, k, k)) + 1j * rng.normal(size=(b, k, k))
     halo, probe, chi = (a.astype(np.complex64) for a in (halo, probe, chi))
-    num, den = gradient_terms(
-        halo, probe, chi,
-        np.empty((b, 2, k, k + 2), np.complex64), np.empty((b, 2, k, k), np.complex64),
-    )
+    num, den = gradient_terms(halo, probe, chi)
     h = halo.astype(np.complex128)
     d_dy = (h[:, 2:, 1:-1] - h[:, :-2, 1:-1]) / 2
     d_dx = (h[:, 1:-1, 2:] - h[:, 1:-1, :-2]) / 2

@@ -281,9 +281,9 @@ def test_a_disc_larger_than_the_detector_is_422_naming_the_semiangle(live, datas
 
 
 def test_a_job_that_cannot_fit_in_memory_is_422_naming_the_field(tmp_path):
-    # 300 MiB: the 4x4 job fits on the detector grid; at upsample 4 its 256-px windows' batch
-    # buffers do not
-    with live_server(tmp_path / "s", max_job_memory_bytes=300 * 2**20) as live, live.client() as c:
+    # 280 MiB: the 4x4 job fits on the detector grid (262 MiB estimated); at upsample 4 its
+    # 256-px windows' batch buffers and finer object do not (297 MiB)
+    with live_server(tmp_path / "s", max_job_memory_bytes=280 * 2**20) as live, live.client() as c:
         dataset_id = ready_dataset(c, tmp_path)["id"]
         submit(c, dataset_id)
         config = example_config(engine={"upsample": 4})
@@ -291,7 +291,7 @@ def test_a_job_that_cannot_fit_in_memory_is_422_naming_the_field(tmp_path):
         assert r.status_code == 422, r.text
         error = r.json()["errors"][0]
         assert error["loc"] == ["body", "config", "engine", "upsample"]
-        assert "a job may use at most 0.293 GiB here" in error["msg"]
+        assert "a job may use at most 0.273 GiB here" in error["msg"]
         assert c.get("/v1/jobs").json()["total"] == 1
 
 
