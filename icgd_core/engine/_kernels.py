@@ -11,13 +11,15 @@ one-position batches and larger ones round alike.
 The sums over a window may be reordered (``reassoc``: vectorised), and each row is summed in
 the arrays' real dtype before the rows are added in float64. ``cache=True`` keeps the compiled
 code beside this file (or in the user's cache directory where that is read-only), so a
-process compiles each signature once per installation.
+process compiles each signature once per installation; with no writable place at all each
+process compiles its own (:func:`compiled`).
 """
 
 import numba
 import numpy as np
 
 __all__ = [
+    "compiled",
     "exit_wave",
     "exit_waves",
     "gd_sums",
@@ -34,10 +36,25 @@ __all__ = [
     "update_windows_batch",
 ]
 
-_jit = numba.njit(nogil=True, cache=True, error_model="numpy")
-_reduce = numba.njit(nogil=True, cache=True, error_model="numpy", fastmath={"reassoc"})
+
+def compiled(**options):
+    """``numba.njit(nogil=True, error_model="numpy", cache=True, **options)``, compiled in each
+    process instead where Numba finds nowhere to write its cache (a read-only install with no
+    writable home or ``NUMBA_CACHE_DIR``), where ``cache=True`` alone fails at import."""
+
+    def decorate(function):
+        try:
+            return numba.njit(nogil=True, error_model="numpy", cache=True, **options)(function)
+        except RuntimeError:  # "cannot cache function ...: no locator available"
+            return numba.njit(nogil=True, error_model="numpy", **options)(function)
+
+    return decorate
+
+
+_jit = compiled()
+_reduce = compiled(fastmath={"reassoc"})
 """For the loops that sum over the window: the sums may be reordered (vectorised)."""
-_peak = numba.njit(nogil=True, cache=True, error_model="numpy", fastmath={"nnan", "nsz"})
+_peak = compiled(fastmath={"nnan", "nsz"})
 """For the row maximum of ``|O|²`` (vectorised: no NaN in a finite object)."""
 
 

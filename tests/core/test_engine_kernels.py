@@ -4,6 +4,7 @@ named by its errors."""
 
 import dataclasses
 
+import numba
 import numpy as np
 import pytest
 import scipy.fft
@@ -141,3 +142,15 @@ def test_fused_modulus_step_equals_the_noise_model_factor(model, window):
     assert error == pytest.approx(expected_error, rel=1e-5)
     np.testing.assert_allclose(work, expected, rtol=1e-5, atol=1e-6 * np.abs(expected).max())
     assert np.isfinite(work).all()
+
+
+def test_kernels_compile_where_numba_cannot_cache():
+    """A function whose source has no place for Numba's cache (here: code with no file, as a
+    read-only install without a writable home has none) is compiled per process instead of
+    failing at import, and computes the same."""
+    namespace: dict = {}
+    exec(compile("def twice(a):\n    return 2 * a\n", "<no file>", "exec"), namespace)
+    with pytest.raises(RuntimeError, match="cannot cache"):
+        numba.njit(cache=True)(namespace["twice"])
+    twice = kernels.compiled()(namespace["twice"])
+    np.testing.assert_array_equal(twice(np.arange(3.0)), [0.0, 2.0, 4.0])
