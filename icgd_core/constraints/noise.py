@@ -12,7 +12,8 @@ The model: the true ``e`` is normal with variance ``s²`` per axis, the converge
 ``e`` plus noise of variance ``κ v`` (``κ ≥ 1``: the object is fitted to the same noise, so the
 joint estimate is worse than the bound; measured 2.6). :func:`jitter_prior` estimates ``s²``
 and ``κ`` by maximum likelihood of ``ê ~ N(0, s² + κ v)`` (``κ`` is defined where ``v`` varies
-between positions, ~13× in focus; it is kept in ``[1, 10]``), and :func:`jitter_weights` gives
+between positions, ~13× in focus; it is kept in ``[1, 10]``, with a weak prior around 2 that
+decides where ``v`` hardly varies and the data do not), and :func:`jitter_weights` gives
 the posterior-mean weights ``s² / (s² + κ v)``: a dark or flat patch's jitter estimate is
 shrunk, a sharp one's is kept, and where the data show no jitter above the noise (``s² → 0``)
 none is applied.
@@ -39,6 +40,17 @@ MAX_INFORMATION_FACTOR = 10.0
 
 _FACTOR_GRID = 25
 """Points of the log grid of ``κ`` before the 1-D refinement."""
+
+TYPICAL_INFORMATION_FACTOR = 2.0
+"""The centre of the weak prior on ``κ``: the middle of the 1.7–2.6 measured on in-focus
+scans, where ``v`` varies enough between positions for the data to determine it."""
+
+INFORMATION_FACTOR_LOG_SPREAD = float(np.log(2.0))
+"""The prior's spread of ``ln κ`` (one standard deviation: ``κ`` between 1 and 4). Where ``v``
+hardly varies (a defocused probe) the data determine only ``s² + κ v``, not ``κ``: without a
+prior the fit then drifted to the ceiling and halved a jitter that GD had measured to within
+its error (simulated 100 Å defocus, 1e6 e/Å², 16×16: 0.044 → 0.070 Å). Where ``v`` varies,
+hundreds of positions outweigh it."""
 
 
 class JitterPrior(NamedTuple):
@@ -71,13 +83,15 @@ def jitter_prior(
 ) -> JitterPrior:
     """``s²`` per axis and ``κ`` from ML estimates ``ê`` (N, 2) Å and their bound ``v`` (N, 2) Å².
 
-    Maximum likelihood of the marginal model ``ê ~ N(0, s²_axis + κ v)``, ``κ`` in
-    ``[min_factor, max_factor]``: for each ``κ`` of a log grid the two ``s²`` are 1-D
-    likelihood maximisations, and the best ``κ`` is refined between its neighbours. Unlike a
-    regression of ``ê²`` on ``v`` it weights each position by its own variance, so it stays
-    right where ``v`` hardly varies (a defocused probe) or is tiny against ``s²`` (high dose):
-    there the regression's slope ``κ`` is free and ran to 3478 on a simulated 200 Å defocus
-    scan at 1e6 e/Å², zeroing a jitter of 0.1 Å per axis that the data determine to 0.003 Å.
+    The marginal model ``ê ~ N(0, s²_axis + κ v)``, ``κ`` in ``[min_factor, max_factor]`` with
+    a weak log-normal prior (:data:`TYPICAL_INFORMATION_FACTOR`,
+    :data:`INFORMATION_FACTOR_LOG_SPREAD`): for each ``κ`` of a log grid the two ``s²`` are
+    1-D likelihood maximisations, and the most probable ``κ`` is refined between its
+    neighbours. Unlike a regression of ``ê²`` on ``v`` it weights each position by its own
+    variance, so it stays right where ``v`` hardly varies (a defocused probe) or is tiny
+    against ``s²`` (high dose): there the regression's slope ``κ`` is free and ran to 3478 on a
+    simulated 200 Å defocus scan at 1e6 e/Å², zeroing a jitter of 0.1 Å per axis that the data
+    determine to 0.003 Å.
     """
     e = as_vectors(estimate_A, "estimate_A")
     v = np.asarray(variance_A2, dtype=np.float64)
@@ -92,13 +106,17 @@ def jitter_prior(
     e2 = e**2
     grid = np.geomspace(min_factor, max_factor, _FACTOR_GRID) if max_factor > min_factor else (
         np.array([min_factor]))
-    fits = [_axis_variances(e2, kappa * v) for kappa in grid]
-    best = int(np.argmin([nll for _, nll in fits]))
+
+    def objective(log_k: float) -> float:  # −2 ln of likelihood × prior of ln κ
+        prior = ((log_k - np.log(TYPICAL_INFORMATION_FACTOR)) / INFORMATION_FACTOR_LOG_SPREAD) ** 2
+        return _axis_variances(e2, np.exp(log_k) * v)[1] + prior
+
+    best = int(np.argmin([objective(float(np.log(kappa))) for kappa in grid]))
     if len(grid) > 1:
         lo, hi = grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)]
         refined = optimize.minimize_scalar(
-            lambda log_k: _axis_variances(e2, np.exp(log_k) * v)[1],
-            bounds=(np.log(lo), np.log(hi)), method="bounded", options={"xatol": 1e-4})
+            objective, bounds=(np.log(lo), np.log(hi)), method="bounded",
+            options={"xatol": 1e-4})
         kappa = float(np.exp(refined.x))
     else:
         kappa = float(grid[0])

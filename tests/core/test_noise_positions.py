@@ -73,6 +73,24 @@ def test_jitter_prior_keeps_a_jitter_far_above_a_uniform_bound():
         assert np.all(jitter_weights(prior, bound) > 0.98)
 
 
+def test_jitter_prior_without_information_on_the_factor_keeps_the_typical_one():
+    """A defocused probe at a dose where the jitter and the noise are of one size: ``v`` the
+    same everywhere, so the data fix ``s² + κ v`` but not ``κ``. The weak prior keeps ``κ`` near
+    its typical 2 (here the truth) and the weights near the true posterior's
+    ``s² / (s² + 2v) = 0.86``; the likelihood alone ran to the ceiling (κ = 10, weights 0.5)
+    on such data and halved a jitter that GD had measured to within its error."""
+    s, kappa_true, sd = 0.07, 2.0, 0.02
+    true_weight = s**2 / (s**2 + kappa_true * sd**2)
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        bound = rng.uniform(0.97, 1.03, (256, 2)) * sd**2  # Å², 16 × 16 positions
+        estimate = rng.normal(0, s, (256, 2)) + rng.normal(0, np.sqrt(kappa_true * bound))
+        prior = jitter_prior(estimate, bound)
+        assert 1.0 <= prior.information_factor <= 4.0
+        weights = jitter_weights(prior, bound)
+        assert np.all(np.abs(weights - true_weight) < 0.1)
+
+
 def test_cramer_rao_is_infinite_without_information():
     v = cramer_rao_A2(np.array([[2.0, 0.0]]), 0.5)
     assert v[0, 0] == pytest.approx(0.25 / 4)
