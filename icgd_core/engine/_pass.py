@@ -230,7 +230,7 @@ class EpiePass:
             kernels.probe_updates(obj, self.starts, index, wave, aux, peaks)
         if self.update_probe:
             fft2_inplace(aux, forward=True, workers=workers)
-            steps = np.array([self._probe_step(p) for p in peaks.tolist()], plan.real_dtype)
+            steps = (self.probe_step / np.maximum(peaks, self.tiny)).astype(plan.real_dtype)
             kernels.unshift_add_batch(self.probe_hat, aux, self.ramp_y, self.ramp_x, index,
                                       steps)
 
