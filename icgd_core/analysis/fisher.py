@@ -86,8 +86,9 @@ def _detector_index(window_px: int, detector_px: int | None) -> npt.NDArray[np.i
             f"detector_px: need a whole number of pixels ≤ the {window_px}-px probe window, "
             f"got {detector_px!r}"
         )
-    return np.mod(np.round(fftfreq(detector_px) * detector_px).astype(np.intp),
-                  window_px)
+    index: npt.NDArray[np.intp] = np.mod(
+        np.round(fftfreq(detector_px) * detector_px).astype(np.intp), window_px)
+    return index
 
 
 def _checked(

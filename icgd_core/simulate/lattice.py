@@ -95,7 +95,8 @@ def phase_rad(points_A: np.ndarray, crystal: CrystalParams) -> np.ndarray:
 
 def transmission(points_A: np.ndarray, crystal: CrystalParams) -> np.ndarray:
     """Transmission function ``exp(i φ)`` (complex128) at ``points_A`` (..., 2) Å."""
-    return np.exp(1j * phase_rad(points_A, crystal))
+    wave: np.ndarray = np.exp(1j * phase_rad(points_A, crystal))
+    return wave
 
 
 def column_positions(
