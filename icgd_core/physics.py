@@ -14,6 +14,7 @@ from icgd_core.fft import fft2, fftfreq, fftfreq_grid, fftshift, ifft2
 __all__ = [
     "Aberrations",
     "aperture_radius_px",
+    "depth_of_field_A",
     "detector_pixel_invA",
     "fourier_shift",
     "make_probe",
@@ -33,6 +34,13 @@ def wavelength_A(energy_eV: float) -> float:
     energy_J = energy_eV * _E
     momentum = np.sqrt(2.0 * _M0 * energy_J * (1.0 + energy_J / (2.0 * _M0 * _C**2)))
     return float(_H / momentum * 1e10)
+
+
+def depth_of_field_A(energy_eV: float, semiangle_mrad: float) -> float:
+    """The probe's depth of field ``λ / α²`` in Å: beyond this defocus the probe spans several
+    atomic columns and the patterns carry the specimen as a shadow image in the bright-field
+    disc (a Ronchigram) rather than as dark-field scattering of one column."""
+    return wavelength_A(energy_eV) / (semiangle_mrad * 1e-3) ** 2
 
 
 def detector_pixel_invA(

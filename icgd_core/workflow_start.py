@@ -26,7 +26,7 @@ from icgd_core.config import (
 )
 from icgd_core.engine import UpsampleDecision, choose_upsample, initial_state
 from icgd_core.io import Dataset
-from icgd_core.physics import wavelength_A
+from icgd_core.physics import depth_of_field_A
 from icgd_core.workflow_stages import total_iterations
 from icgd_core.workflow_types import ProgressReport, RunLog, Stage
 
@@ -62,7 +62,7 @@ def probe_hold_reason(config: ReconstructionConfig, noise_model: NoiseModel) -> 
         return "affine.probe = hold: the probe is held during stage 2"
     if choice is ProbeDuringAffine.AUTO:
         exp = config.experiment
-        depth_A = wavelength_A(exp.energy_eV) / (exp.semiangle_mrad * 1e-3) ** 2
+        depth_A = depth_of_field_A(exp.energy_eV, exp.semiangle_mrad)
         if noise_model is not NoiseModel.POISSON or abs(exp.defocus_A) <= depth_A:
             return None
         return (
@@ -87,8 +87,11 @@ def decide_upsample(
     geometry: the one derivation of the run's window and pixel, which the initial state and
     the engine's plan are both given."""
     detector = check_geometry(config, patterns.shape[-2:])
+    exp = config.experiment
     decision = choose_upsample(
-        patterns, config.engine.upsample, bright_field_radius_px=detector.aperture_radius_px
+        patterns, config.engine.upsample, bright_field_radius_px=detector.aperture_radius_px,
+        defocus_over_depth=abs(exp.defocus_A) / depth_of_field_A(exp.energy_eV,
+                                                                 exp.semiangle_mrad),
     )
     engine = config.engine.model_copy(update={"upsample": decision.factor})
     resolved = config.model_copy(update={"engine": engine})

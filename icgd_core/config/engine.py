@@ -129,8 +129,10 @@ class EngineConfig(_Strict):
     pattern that a 2× window would hold, and upsample when ``S`` is at least
     :data:`UPSAMPLE_AUTO_THRESHOLD` (the Rose criterion) times its Poisson noise ``√S``;
     uncounted data are taken as noise-free and upsampled when ``S`` is at least 10⁻⁴ of the
-    pattern. The memory check assumes 2 for ``auto``. An integer fixes it; [1, 4]; costs
-    about ``upsample²`` in time."""
+    pattern. Counted data recorded with the probe defocused beyond its depth of field λ/α²
+    keep the detector's grid (their positions lie in the bright-field shadow image; measured
+    in :mod:`icgd_core.engine.upsampling`). The memory check assumes 2 for ``auto``. An
+    integer fixes it; [1, 4]; costs about ``upsample²`` in time."""
     device: Device = Device.CPU
     """``cpu`` (NumPy/SciPy) or ``gpu`` (CuPy on a CUDA device: the ``gpu`` extra, ``pip
     install 'icgd[gpu]'``; runs ``update = simultaneous`` only). A plan for ``gpu`` without

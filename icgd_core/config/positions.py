@@ -136,15 +136,20 @@ class ProbeDuringAffine(StrEnum):
     """``hold`` on counted data (the ``poisson`` noise model) when the probe is defocused
     beyond its depth of field (``|defocus| > λ / α²``), else ``refine``. With a defocused probe
     a change of its defocus and a uniform scaling of the scan (with the object) give nearly
-    the same patterns; with shot noise, a probe refined while the affine constraint amplifies
-    the shifts' uniform part lets the scan's scale follow the probe's drift. Measured (16 × 16
-    simulated mixture, sharp columns, A 10 / B 60 / C 80 / final 10; RMS error from 0.262 Å
-    nominal), refined → held: at 200 Å defocus and 1e5 e/Å² 0.345 → 0.158 Å (the affine part
-    0.31 → 0.07 Å, from 0.12 Å nominal), at 100 Å 0.238 → 0.148 Å; at 1e6 e/Å² 0.183 →
-    0.128 Å (200 Å) and 0.073 → 0.043 Å (100 Å). Noise-free data keep the probe refined: on
-    the shared 150 Å multislice file (A 10 / B 80 / C 110 / final 10) refined ends at
-    0.0012 Å, held at 0.062 Å. In focus, holding it is worse too (noise-free 0.014 →
-    0.024 Å)."""
+    the same patterns, and a probe refined while the affine constraint amplifies the shifts'
+    uniform part lets the scan's scale follow it. With the full step β that happens within 50
+    iterations at 1e5 e/Å² (16 × 16 simulated mixture, sharp columns, 200 Å, A 10 / B 60 / C 80
+    / final 10: affine part 0.12 Å nominal → 0.32 Å); the probe step that follows the counts
+    (``engine.probe_electrons``) stops that one, and on short schedules refining is then the
+    better choice (a Poisson sample of the shared 150 Å multislice file, grid of the detector,
+    A 10 / B 80 / C 110 / final 10, held → refined: 0.073 → 0.016 Å at 1e6 e/Å², 0.095 → 0.042
+    Å at 1e5). Through the paper's 1800 stage-2 iterations, though, the refined probe and the
+    scale drift together and then run away at 1e6 e/Å², where the step is not capped: scale
+    −0.25 % at iteration 100, −0.9 % at 800, −9 % at 1000, −20 % at the end, 0.82 Å RMS
+    (nominal 0.343 Å). Held, the scale waits at +3.1 % through stage 2 and stage 3 removes it:
+    0.016 Å at the end. So ``auto`` holds: it never ends far from the truth. (At 1e5 e/Å², where
+    the step is capped, refined ends at 0.043 Å with the paper schedule.) Noise-free data keep
+    the probe refined: on the shared 150 Å file refined ends at 0.0012 Å, held at 0.062 Å."""
     HOLD = "hold"
     """The probe stays as it is in stage 2 and is refined again from stage 3 on."""
     REFINE = "refine"
@@ -161,8 +166,10 @@ class AffineConfig(_Strict):
     probe: ProbeDuringAffine = ProbeDuringAffine.AUTO
     """Whether ``icgd``'s stage 2 refines the probe: ``auto`` holds it on counted data when the
     defocus exceeds the probe's depth of field λ/α² (there a defocus change and a scan scaling
-    look alike, and with shot noise the affine constraint follows the probe's drift), else
-    refines it; ``hold``; ``refine`` (the paper)."""
+    look alike, and over a long stage 2 the affine constraint follows the probe's drift; see
+    :attr:`ProbeDuringAffine.AUTO` for the measurements), else refines it; ``hold``; ``refine``
+    (the paper; better on counted defocused data with a stage 2 of under a hundred
+    iterations)."""
 
 
 class LineConfig(_Strict):

@@ -18,6 +18,19 @@ frequencies are those of each pattern's own exit wave. Uncounted intensities car
 and are taken as noise-free: there 2 is chosen when the fraction ``S / ΣI`` of the pattern
 beyond the edge reaches :data:`NOISE_FREE_MIN_FRACTION`, below which the coarse grid is as
 accurate (simulated smooth columns, fraction 6·10⁻⁵: 0.0078 vs 0.0077 Å, at 2.7× the time).
+
+A probe defocused beyond its depth of field ``λ / α²``
+(:func:`~icgd_core.physics.depth_of_field_A`) spans several columns, and the patterns carry the
+specimen as a shadow image inside the bright-field disc: the positions are fixed there, well
+inside the detector, and the coarse grid's bias is small (noise-free simulation at 200 Å:
+0.0145 Å at 1, 0.0076 Å at 2), while on counted data the free frequencies of the finer grid
+still fit the noise. So on counted data beyond the depth of field ``auto`` keeps the detector's
+grid whatever ``S`` is. Measured with the default config (RMS error at 1 → at 2): a Poisson
+sample of the shared 150 Å multislice file at 1e6 e/Å², A 10 / B 80 / C 110 / final 10:
+0.073 → 0.103 Å (0.016 → 0.050 Å with ``affine.probe = refine``); simulated sharp columns,
+16 × 16, 1e6 e/Å², A 10 / B 60 / C 80 / final 10, two seeds each: 200 Å 0.041 / 0.040 →
+0.128 / 0.122 Å, 100 Å 0.043 / 0.041 → 0.043 Å (refined: 0.040 / 0.040 → 0.183 / 0.196 Å and
+0.044 / 0.041 → 0.068 / 0.053 Å). In focus 2 stays right (simulated, 1e6 e/Å²: 0.113 → 0.097 Å).
 """
 
 from dataclasses import dataclass
@@ -44,7 +57,9 @@ class UpsampleDecision:
     ``beyond_counts``: ``S``, the intensity per pattern extrapolated beyond the detector edge
     (counts on counted data, the data's units otherwise); ``ratio``: ``S / √S`` on counted data
     (``threshold``: the Rose criterion), the fraction ``S / ΣI`` otherwise (``threshold``:
-    :data:`NOISE_FREE_MIN_FRACTION`); none when ``upsample`` was fixed.
+    :data:`NOISE_FREE_MIN_FRACTION`); none when ``upsample`` was fixed. ``defocus_over_depth``:
+    the experiment's ``|defocus| / (λ / α²)``; above 1 on counted data the factor is 1 whatever
+    the ratio (module docstring).
     """
 
     factor: int
@@ -53,6 +68,13 @@ class UpsampleDecision:
     ratio: float | None = None
     threshold: float = UPSAMPLE_AUTO_THRESHOLD
     counted: bool | None = None
+    defocus_over_depth: float = 0.0
+
+    @property
+    def defocused(self) -> bool:
+        """Whether the detector's grid was kept because counted data were recorded beyond the
+        probe's depth of field."""
+        return bool(self.chosen and self.counted and self.defocus_over_depth > 1.0)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready record for the results' ``upsample`` attribute."""
@@ -63,6 +85,8 @@ class UpsampleDecision:
             "ratio": _finite(self.ratio),
             "threshold": self.threshold if self.chosen else None,
             "counted": self.counted,
+            "defocus_over_depth_of_field": _finite(self.defocus_over_depth),
+            "kept_for_defocus": self.defocused,
         }
 
     def message(self) -> str:
@@ -70,6 +94,13 @@ class UpsampleDecision:
         if not self.chosen:
             return f"engine.upsample = {self.factor} (fixed by the config)"
         compare = "≥" if self.factor > 1 else "<"
+        if self.defocused:
+            return (
+                f"engine.upsample auto: 1 (counted data with the probe defocused "
+                f"{self.defocus_over_depth:.3g} × beyond its depth of field λ/α²: the positions "
+                "lie in the bright-field shadow image and a finer grid's free frequencies fit "
+                f"the noise; S/√S = {self.ratio:.3g})"
+            )
         if self.counted:
             return (
                 f"engine.upsample auto: {self.factor} (S = {self.beyond_counts:.3g} counts per "
@@ -146,10 +177,12 @@ def choose_upsample(
     setting: Upsample | int,
     *,
     bright_field_radius_px: float,
+    defocus_over_depth: float = 0.0,
 ) -> UpsampleDecision:
     """The factor for ``engine.upsample = setting`` on ``patterns`` ``(N, K, K)`` (zero
     frequency at ``[0, 0]``); whole-number intensities are taken as electron counts (Poisson),
-    as ``engine.noise_model = auto`` takes them."""
+    as ``engine.noise_model = auto`` takes them. ``defocus_over_depth``: ``|defocus| / (λ /
+    α²)`` of the experiment (0: in focus)."""
     if isinstance(setting, Upsample):
         if setting is not Upsample.AUTO:
             raise ValueError(f"engine.upsample: unknown choice {setting!r}")
@@ -170,6 +203,8 @@ def choose_upsample(
     else:
         ratio = beyond / max(float(mean.sum()), np.finfo(np.float64).tiny)
         threshold = NOISE_FREE_MIN_FRACTION
-    factor = UPSAMPLE_AUTO_MAX if ratio >= threshold else 1
+    defocused = counted and defocus_over_depth > 1.0
+    factor = UPSAMPLE_AUTO_MAX if ratio >= threshold and not defocused else 1
     return UpsampleDecision(factor=factor, chosen=True, beyond_counts=beyond, ratio=float(ratio),
-                            threshold=threshold, counted=counted)
+                            threshold=threshold, counted=counted,
+                            defocus_over_depth=float(defocus_over_depth))

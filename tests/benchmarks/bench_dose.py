@@ -5,7 +5,8 @@ bound of the scan positions, at several doses and defoci (issue #11).
         [--only NAME[,NAME...]] [--truth-iterations 60] [--upsample auto|1|2]
 
 Rows: the shared multislice mixture (``shared_df0`` noise-free, ``shared_df0_dose1e6``,
-``_dose1e5``, ``_dose1e4``; ``shared_df150`` noise-free at 150 Å defocus) and the simulator's
+``_dose1e5``, ``_dose1e4``; ``shared_df150`` noise-free at 150 Å defocus, and its Poisson
+samples ``shared_df150_dose1e6`` / ``_dose1e5`` drawn here with a fixed seed) and the simulator's
 mixture of sharp columns (σ 0.15 Å, exit waves twice as fine as the detector) at the same doses
 and at 0, 100 and 200 Å defocus (``sim_df<defocus>[_dose<dose>]``). ``--quick``: simulator rows
 only, a 16 × 16 scan and a tiny schedule. Every run uses the default config (calibration on),
@@ -71,6 +72,9 @@ SHARED_FILES = (
     ("shared_df0_dose1e4", "mos2_df0A_32x32_h_mixture_dose1e4.h5", 1e4),
     ("shared_df150", "mos2_df150A_32x32_h_mixture.h5", None),
 )
+SAMPLED_DOSES = (1e6, 1e5)
+"""Doses of the Poisson samples drawn here from the noise-free 150 Å file (``SAMPLE_SEED``)."""
+SAMPLE_SEED = 20261225
 NOISE_FREE_REFERENCE = {0.0: "mos2_df0A_32x32_h_mixture.h5",
                         150.0: "mos2_df150A_32x32_h_mixture.h5"}
 
@@ -160,9 +164,21 @@ def _shared_truth(defocus_A: float, iterations: int, cache: dict) -> dict:
     return cache[defocus_A]
 
 
-def _shared_row(path, dose, schedule, iterations, cache):
+def _poisson_sample(dataset, dose: float, step_A: float):
+    """The noise-free file's patterns (fractions of the incident probe) counted at ``dose``
+    e/Å²: Poisson with mean ``dose · step²`` electrons per incident probe (a fixed seed)."""
+    electrons = dose * step_A**2
+    counts = np.random.default_rng(SAMPLE_SEED).poisson(
+        np.asarray(dataset.patterns, dtype=np.float64) * electrons).astype(np.float32)
+    counts.flags.writeable = False
+    return dataclasses.replace(dataset, patterns=counts)
+
+
+def _shared_row(path, dose, schedule, iterations, cache, *, sampled: bool = False):
     experiment = _experiment_of(path)
     dataset = load_dataset(path, DataConfig(), experiment)
+    if sampled:
+        dataset = _poisson_sample(dataset, dose, experiment.scan_step_A)
     config = _default_config(experiment, schedule)
     truth = None
     if dose is not None:
@@ -188,6 +204,13 @@ def _shared_rows(schedule: dict, iterations: int):
             defocus = float(f.attrs["defocus_A"])
         yield name, dose, defocus, (lambda path=path, dose=dose:
                                     _shared_row(path, dose, schedule, iterations, cache))
+    # No counted file exists at 150 Å: Poisson samples of the noise-free one stand in.
+    path = SHARED / NOISE_FREE_REFERENCE[150.0]
+    if path.exists():
+        for dose in SAMPLED_DOSES:
+            yield (f"shared_df150{_dose_tag(dose)}", dose, 150.0,
+                   lambda dose=dose: _shared_row(path, dose, schedule, iterations, cache,
+                                                 sampled=True))
 
 
 def _calibration_summary(record: dict | None, true_matrix: np.ndarray) -> str:

@@ -42,9 +42,10 @@ def make_simulation():
         seed=0,
         oversample=1,
         column_sigma_A=None,
+        defocus_A=0.0,
     ):
         key = (ErrorCase(case), tuple(scan_shape), detector_px, dose, seed, oversample,
-               column_sigma_A)
+               column_sigma_A, defocus_A)
         if key not in cache:
             crystal = CrystalParams() if column_sigma_A is None else CrystalParams(
                 column_sigma_A=column_sigma_A
@@ -56,6 +57,7 @@ def make_simulation():
                 dose_e_per_A2=dose,
                 oversample=oversample,
                 crystal=crystal,
+                defocus_A=defocus_A,
             )
             cache[key] = simulate(key[0], params, np.random.default_rng(seed))
         return cache[key]

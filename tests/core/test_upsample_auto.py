@@ -85,6 +85,31 @@ def test_counted_data_upsample_only_above_the_noise(ratio, factor):
     assert f"auto: {factor}" in decision.message()
 
 
+def test_counted_data_beyond_the_depth_of_field_keep_the_detector_grid():
+    """Above the Rose criterion, but recorded 1.5 depths of field out of focus: the positions
+    lie in the bright-field shadow image, and the finer grid would only fit noise."""
+    patterns = _counted(3 * UPSAMPLE_AUTO_THRESHOLD, np.random.default_rng(3))
+    decision = choose_upsample(patterns, Upsample.AUTO, bright_field_radius_px=BRIGHT_FIELD_PX,
+                               defocus_over_depth=1.5)
+    assert decision.ratio >= UPSAMPLE_AUTO_THRESHOLD
+    assert decision.factor == 1
+    assert decision.defocused
+    record = decision.as_dict()
+    assert record["kept_for_defocus"] is True
+    assert record["defocus_over_depth_of_field"] == pytest.approx(1.5)
+    assert "depth of field" in decision.message()
+    # Within the depth of field the Rose criterion decides again.
+    inside = choose_upsample(patterns, Upsample.AUTO, bright_field_radius_px=BRIGHT_FIELD_PX,
+                             defocus_over_depth=0.9)
+    assert (inside.factor, inside.defocused) == (UPSAMPLE_AUTO_MAX, False)
+    # Noise-free data at any defocus: the coarse grid's bias is all there is to weigh.
+    fraction = choose_upsample(patterns / 1e4 + 1e-7, Upsample.AUTO,
+                               bright_field_radius_px=BRIGHT_FIELD_PX, defocus_over_depth=4.0)
+    assert fraction.counted is False
+    assert not fraction.defocused
+    assert fraction.factor == UPSAMPLE_AUTO_MAX
+
+
 @pytest.mark.parametrize(("fraction", "factor"), [(3 * NOISE_FREE_MIN_FRACTION, UPSAMPLE_AUTO_MAX),
                                                   (NOISE_FREE_MIN_FRACTION / 3, 1), (0.0, 1)])
 def test_noise_free_data_upsample_when_the_edge_holds_enough_of_the_pattern(fraction, factor):
@@ -196,3 +221,20 @@ def test_auto_keeps_the_detector_grid_on_dose_limited_data(make_simulation):
     # The auto run is the run at 1. Two estimates closer than the Cramér–Rao spread cannot be
     # told apart at this dose: auto must be no worse than 2 beyond it.
     assert _rms(auto, sim) <= _rms(_run(sim, UPSAMPLE_AUTO_MAX), sim) + _crb_rms_A(sim)
+
+
+def test_auto_keeps_the_detector_grid_on_counted_data_out_of_focus(make_simulation):
+    """200 Å defocus (4.3 depths of field λ/α² at 80 keV, 30 mrad), 1e6 e/Å²: enough scattering
+    beyond the edge for the Rose criterion, but the finer grid ends farther from the truth by
+    more than the Cramér–Rao spread of the positions (measured: 0.043 Å at 1, 0.098 Å at 2, the
+    bound 0.026 Å)."""
+    sim = make_simulation(ErrorCase.MIXTURE, scan_shape=(16, 16), detector_px=64, dose=1e6,
+                          oversample=2, column_sigma_A=0.15, seed=4, defocus_A=200.0)
+    reports = []
+    auto = _run(sim, "auto", reports)
+    assert auto.upsample["factor"] == 1
+    assert auto.upsample["kept_for_defocus"] is True
+    assert auto.upsample["ratio"] >= UPSAMPLE_AUTO_THRESHOLD
+    assert any("depth of field" in r.message for r in reports if r.message)
+    finer = _run(sim, UPSAMPLE_AUTO_MAX)
+    assert _rms(auto, sim) + _crb_rms_A(sim) < _rms(finer, sim)
