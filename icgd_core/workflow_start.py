@@ -47,6 +47,13 @@ SHIFT_CLASSES = ("affine", "line", "lpf", "hpf", "unconstrained")
 """The per-class shift accumulators of a run (results' ``shifts/<name>``)."""
 
 
+def _defocus_over_depth(config: ReconstructionConfig) -> float:
+    """The experiment's ``|defocus|`` in units of the probe's depth of field ``λ / α²``: above 1
+    the probe spans several columns (the upsample rule and ``affine.probe = auto`` act there)."""
+    exp = config.experiment
+    return abs(exp.defocus_A) / depth_of_field_A(exp.energy_eV, exp.semiangle_mrad)
+
+
 def probe_hold_reason(config: ReconstructionConfig, noise_model: NoiseModel) -> str | None:
     """Why ``icgd``'s stage 2 holds the probe (``affine.probe``), or none when it refines it.
 
@@ -63,7 +70,7 @@ def probe_hold_reason(config: ReconstructionConfig, noise_model: NoiseModel) -> 
     if choice is ProbeDuringAffine.AUTO:
         exp = config.experiment
         depth_A = depth_of_field_A(exp.energy_eV, exp.semiangle_mrad)
-        if noise_model is not NoiseModel.POISSON or abs(exp.defocus_A) <= depth_A:
+        if noise_model is not NoiseModel.POISSON or _defocus_over_depth(config) <= 1.0:
             return None
         return (
             f"affine.probe = auto: the probe is held during stage 2, because the data are "
@@ -87,11 +94,9 @@ def decide_upsample(
     geometry: the one derivation of the run's window and pixel, which the initial state and
     the engine's plan are both given."""
     detector = check_geometry(config, patterns.shape[-2:])
-    exp = config.experiment
     decision = choose_upsample(
         patterns, config.engine.upsample, bright_field_radius_px=detector.aperture_radius_px,
-        defocus_over_depth=abs(exp.defocus_A) / depth_of_field_A(exp.energy_eV,
-                                                                 exp.semiangle_mrad),
+        defocus_over_depth=_defocus_over_depth(config),
     )
     engine = config.engine.model_copy(update={"upsample": decision.factor})
     resolved = config.model_copy(update={"engine": engine})

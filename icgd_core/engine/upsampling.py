@@ -74,7 +74,7 @@ class UpsampleDecision:
     def defocused(self) -> bool:
         """Whether the detector's grid was kept because counted data were recorded beyond the
         probe's depth of field."""
-        return bool(self.chosen and self.counted and self.defocus_over_depth > 1.0)
+        return self.chosen and _kept_for_defocus(bool(self.counted), self.defocus_over_depth)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready record for the results' ``upsample`` attribute."""
@@ -111,6 +111,11 @@ class UpsampleDecision:
             f"engine.upsample auto: {self.factor} (noise-free data: {self.ratio:.3g} of each "
             f"pattern's intensity beyond the detector edge, {compare} {self.threshold:g})"
         )
+
+
+def _kept_for_defocus(counted: bool, defocus_over_depth: float) -> bool:
+    """The defocus rule (module docstring): counted data beyond the depth of field keep 1."""
+    return counted and defocus_over_depth > 1.0
 
 
 def _finite(value: float | None) -> float | None:
@@ -203,8 +208,8 @@ def choose_upsample(
     else:
         ratio = beyond / max(float(mean.sum()), np.finfo(np.float64).tiny)
         threshold = NOISE_FREE_MIN_FRACTION
-    defocused = counted and defocus_over_depth > 1.0
-    factor = UPSAMPLE_AUTO_MAX if ratio >= threshold and not defocused else 1
+    kept = _kept_for_defocus(counted, defocus_over_depth)
+    factor = UPSAMPLE_AUTO_MAX if ratio >= threshold and not kept else 1
     return UpsampleDecision(factor=factor, chosen=True, beyond_counts=beyond, ratio=float(ratio),
                             threshold=threshold, counted=counted,
                             defocus_over_depth=float(defocus_over_depth))
