@@ -4,14 +4,15 @@ First ``engine.upsample = auto`` is resolved on the patterns (:mod:`icgd_core.en
 the decision goes to the results and the first progress report). Stage 0: geometric calibration
 (optional). Stage 1, iterations ``[0, A)``: ePIE, positions fixed.
 Stage 2, ``[A, B)``: ePIE + GD shifts, constrained by the affine, line and LPF constraints, the
-object deformed by the affine + LPF part; the unclaimed rest moves positions as plain GD unless
-``positions.stage2_remainder`` is ``discard``. Stage 3, ``[B, C)``: ePIE + plain GD; at C the HPF
-constraint acts on ``D = positions_C − positions_B``. Stage 4: restore the state saved at B, move
-positions by the HPF shifts (plus D's frequencies below k_l when ``hpf.low_frequencies`` is
-``stage3``; on counted data with ``positions.noise_prior``, the part no constraint claims shrunk
-to its empirical-Bayes estimate), refine object and probe for ``final`` iterations. Modes
-``gd`` (stages 2–3 plain GD, no restore) and ``none`` (positions fixed) run the same schedule
-for comparison.
+object deformed by the affine + LPF part; the unclaimed rest moves positions as plain GD
+(``positions.stage2_remainder = apply``), toward its empirical-Bayes estimate on counted data
+(``posterior``), or not at all (``discard``). Stage 3,
+``[B, C)``: ePIE + plain GD; at C the HPF constraint acts on ``D = positions_C − positions_B``.
+Stage 4: restore the state saved at B, move positions by the HPF shifts (plus D's frequencies
+below k_l when ``hpf.low_frequencies`` is ``stage3``; on counted data with
+``positions.noise_prior``, the part no constraint claims shrunk to its empirical-Bayes
+estimate), refine object and probe for ``final`` iterations. Modes ``gd`` (stages 2–3 plain
+GD, no restore) and ``none`` (positions fixed) run the same schedule for comparison.
 
 The stages are data (:mod:`icgd_core.workflow_stages`: what each does on entry, which position
 update it applies). Under ``schedule.stopping = converged`` a stage ends once its measured
@@ -44,6 +45,7 @@ from icgd_core.constraints import (
     cramer_rao_A2,
     deform_object,
     hpf_component,
+    jitter_map_step,
     jitter_prior,
     jitter_weights,
     line_component,
@@ -164,7 +166,8 @@ class _Run:
         return self._classes(field_A, positions_A, pieces, 1.0)[-1]
 
     def _noise_aware(self) -> bool:
-        """Whether the jitter is shrunk at C (``positions.noise_prior``, ``icgd``, counted data)."""
+        """Whether the jitter prior acts (``positions.noise_prior``, ``icgd``, counted data):
+        the shrinkage at C, and the stage-2 step of ``stage2_remainder = posterior``."""
         cfg = self.config
         return (cfg.positions.noise_prior and cfg.mode is Mode.ICGD
                 and self.plan.noise_model is NoiseModel.POISSON)
@@ -188,12 +191,40 @@ class _Run:
         weight = jitter_weights(jitter_prior(deviation, bound), bound)
         return -(1.0 - weight) * deviation
 
-    def _constrained_update(self, d: np.ndarray, stage_iteration: int) -> np.ndarray:
+    def _map_remainder(self, residual_A: np.ndarray, denominator: np.ndarray | None,
+                       pieces: int) -> np.ndarray:
+        """Stage 2 under ``positions.stage2_remainder = posterior`` (counted data,
+        ``positions.noise_prior``): the step of the unclaimed part ``R`` toward its posterior
+        mean instead of the noisy per-position fit.
+
+        The step is taken as reaching the per-position estimate, ``ê = R + r`` (``r``: this
+        step's unclaimed part); the posterior mean is ``w ê``, ``w = s² / (s² + κ v)``
+        (:mod:`icgd_core.constraints.noise`, ``s²`` and ``κ`` fitted to ``ê`` and the bound
+        ``v`` of this pass), so the step is ``w r − (1 − w) R``: where a position's information
+        is high (``w → 1``) it is plain GD, where low it pulls ``R`` back toward the raster.
+        One EQ5 step in fact moves a position about a quarter of the way (0.22–0.31 measured
+        with the true object), but ``ê = R + 4r`` carries four times the step's fluctuation
+        from pass to pass, and the weights then follow it: after 300 stage-2 iterations on the
+        test's 16×16 scan at 1e5 e/Å² that left 0.57 Å where this leaves 0.21 Å (nominal 0.25
+        Å); the cost is a slower approach on short schedules.
+        Without it ``R`` follows the object's fit to the same noise and random-walks away.
+        """
+        if denominator is None:
+            raise ValueError("the engine returned no GD denominator for a position step")
+        reference = self.checkpoint.positions_calibrated_A
+        current = self._unclaimed(self.state.positions_A - reference, reference, pieces)
+        bound = cramer_rao_A2(denominator, float(self.state.pixel_size_A))
+        weight = jitter_weights(jitter_prior(current + residual_A, bound), bound)
+        return jitter_map_step(current, residual_A, weight)
+
+    def _constrained_update(self, d: np.ndarray, stage_iteration: int,
+                            denominator: np.ndarray | None) -> np.ndarray:
         """Stage 2 (``icgd``): split the raw GD shifts into the constrained classes."""
         cfg = self.config
         positions = self.state.positions_A
+        pieces = self._pieces(stage_iteration)
         fit, affine, line, d_lpf, residual = self._classes(
-            d, positions, self._pieces(stage_iteration), cfg.affine.weight
+            d, positions, pieces, cfg.affine.weight
         )
         d_aff = np.zeros_like(d) if fit is None else fit.shift_A
         d_line = cfg.line.weight * line if cfg.line.enabled else line
@@ -203,6 +234,10 @@ class _Run:
         if remainder_policy is Stage2Remainder.APPLY:
             # Every part of the GD step moves at least as far as plain GD would move it.
             d_rest = residual + left
+        elif remainder_policy is Stage2Remainder.POSTERIOR:
+            unclaimed = (self._map_remainder(residual, denominator, pieces)
+                         if self._noise_aware() else residual)
+            d_rest = unclaimed + left
         elif remainder_policy is Stage2Remainder.DISCARD:
             d_rest = np.zeros_like(d)
         else:
@@ -283,7 +318,8 @@ class _Run:
             return self._end_of_stage3()
         raise ValueError(f"unknown entry action {action!r}")
 
-    def _position_update(self, span: StageSpan, d: np.ndarray | None) -> np.ndarray:
+    def _position_update(self, span: StageSpan, d: np.ndarray | None,
+                         denominator: np.ndarray | None) -> np.ndarray:
         """The position update of ``span``'s policy from this iteration's GD shifts ``d``."""
         policy = span.positions
         if policy is PositionPolicy.FIXED:
@@ -291,7 +327,7 @@ class _Run:
         if d is None:
             raise ValueError("the engine returned no GD shifts for a stage that moves positions")
         if policy is PositionPolicy.CONSTRAINED:
-            update = self._constrained_update(d, self.iteration - span.first)
+            update = self._constrained_update(d, self.iteration - span.first, denominator)
         elif policy is PositionPolicy.PLAIN_FOR_HPF:
             update = d  # undone at C but for its HPF (and low-frequency) part
         elif policy is PositionPolicy.PLAIN:
@@ -324,7 +360,8 @@ class _Run:
             position_step=cfg.positions if moves else None,
         )
         self.state = result.state
-        update = self._position_update(span, result.shifts_A) + restart_update
+        update = self._position_update(span, result.shifts_A, result.gd_denominator)
+        update = update + restart_update
         self.log = self.log.recorded(float(result.error), rms_A(update))
         self.iteration += 1
         return self.log.position_update_rms_A[-1]

@@ -30,6 +30,21 @@ class Stage2Remainder(StrEnum):
     """That part (and what a weight below 1 leaves of a fitted class) also moves the positions,
     as plain GD without deforming the object: scan noise is corrected while the constrained
     classes converge instead of biasing them, and no class moves slower than plain GD."""
+    POSTERIOR = "posterior"
+    """As ``apply``, but on counted data with ``noise_prior`` each step moves the unclaimed part
+    toward its posterior mean under the jitter prior (the prior as a regulariser,
+    :func:`icgd_core.constraints.jitter_map_step`) instead of its per-position fit; elsewhere
+    as ``apply``. Applied in full, that part follows the object's fit to the same noise and
+    random-walks through a long stage 2: on a simulated 16×16 scan of sharp columns in focus at
+    1e5 e/Å² (one position's Cramér–Rao spread ~0.15 Å), after 300 stage-2 iterations the part
+    of the error no affine map explains is 0.44 Å under ``apply`` and 0.21 Å here (nominal
+    0.25 Å); with the paper's schedule, 4 seeds, 0.48 / 0.53 / 1.23 / 0.65 Å under ``apply``,
+    0.27 / 0.91 / 0.96 / 0.28 Å here (nominal 0.22–0.31 Å; the affine part drifts in both).
+    Not the default: it slows the approach on a short stage 2, where the shrinkage at C alone
+    does better (20×20 at 1e5 e/Å², stage 2 of 80 iterations: 0.094 against 0.083 Å;
+    simulated 16×16 in focus at 1e6 e/Å², stage 2 of 50: 0.113 against 0.097 Å), and on the
+    shared files with a stage 2 of 70 iterations it gains at most 0.006 Å (1e6 e/Å² 0.044 →
+    0.038 Å)."""
 
 
 class PositionsConfig(_Strict):
@@ -41,7 +56,9 @@ class PositionsConfig(_Strict):
     """Clip each raw GD step to this many object pixels per axis; none = no clipping."""
     stage2_remainder: Stage2Remainder = Stage2Remainder.APPLY
     """``apply``: the unclaimed (high-frequency) part of the GD shifts moves positions in stage 2
-    too; ``discard``: only the constrained components do (the paper)."""
+    too; ``posterior``: on counted data toward its posterior mean (for a long stage 2 at low
+    dose, see :class:`Stage2Remainder`); ``discard``: only the constrained components do (the
+    paper)."""
     min_counts_per_position: Annotated[float, Field(ge=0, le=1e12)] = 3000.0
     """On counted data, the fewest electrons per pattern (mean) for which the positions are
     refined; below it the run is refused with the reason (set ``mode = none``, or 0 here to
@@ -52,7 +69,8 @@ class PositionsConfig(_Strict):
     """iCGD on counted data (``poisson`` noise model): move the part of the shifts that no
     constraint claims (the scan jitter) to its MAP estimate instead of its noisy per-position
     fit, with the jitter spread and the noise (Cramér–Rao bound from EQ5's Σ|g|²) estimated from
-    the data (:mod:`icgd_core.constraints.noise`). No effect on noise-free data or in ``gd``."""
+    the data (:mod:`icgd_core.constraints.noise`): at C, and in stage 2 too under
+    ``stage2_remainder = posterior``. No effect on noise-free data or in ``gd``."""
 
 
 class Stopping(StrEnum):

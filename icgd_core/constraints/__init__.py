@@ -12,7 +12,13 @@ from .deform import Boundary, deform_object, displacement_field_A
 from .hpf import HpfMaps, HpfMethod, hpf_component, hpf_maps
 from .line import line_component, piece_bounds
 from .lpf import lpf_component, lpf_maps
-from .noise import JitterPrior, cramer_rao_A2, jitter_prior, jitter_weights
+from .noise import (
+    JitterPrior,
+    cramer_rao_A2,
+    jitter_map_step,
+    jitter_prior,
+    jitter_weights,
+)
 
 __all__ = [
     "AffineComponent",
@@ -29,6 +35,7 @@ __all__ = [
     "displacement_field_A",
     "hpf_component",
     "hpf_maps",
+    "jitter_map_step",
     "jitter_prior",
     "jitter_weights",
     "line_component",

@@ -16,7 +16,10 @@ between positions, ~13× in focus; it is kept in ``[1, 10]``, with a weak prior 
 decides where ``v`` hardly varies and the data do not), and :func:`jitter_weights` gives
 the posterior-mean weights ``s² / (s² + κ v)``: a dark or flat patch's jitter estimate is
 shrunk, a sharp one's is kept, and where the data show no jitter above the noise (``s² → 0``)
-none is applied.
+none is applied. iCGD shrinks the restart positions' part to it at C, and under
+``positions.stage2_remainder = posterior`` each stage-2 step moves the unclaimed part toward it
+(:func:`jitter_map_step`: the prior as a regulariser, so it cannot random-walk with the
+object's fit to the noise).
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from scipy import optimize
 
 from ._grid import as_vectors
 
-__all__ = ["JitterPrior", "cramer_rao_A2", "jitter_prior", "jitter_weights"]
+__all__ = ["JitterPrior", "cramer_rao_A2", "jitter_map_step", "jitter_prior", "jitter_weights"]
 
 _MIN_VARIANCE_A2 = 1e-10
 """Floor of ``s²`` (Å²): no evidence of jitter pulls the remainder back to zero."""
@@ -107,11 +110,14 @@ def jitter_prior(
     grid = np.geomspace(min_factor, max_factor, _FACTOR_GRID) if max_factor > min_factor else (
         np.array([min_factor]))
 
-    def objective(log_k: float) -> float:  # −2 ln of likelihood × prior of ln κ
+    def objectives(log_k: np.ndarray) -> np.ndarray:  # −2 ln of likelihood × prior of ln κ
         prior = ((log_k - np.log(TYPICAL_INFORMATION_FACTOR)) / INFORMATION_FACTOR_LOG_SPREAD) ** 2
-        return _axis_variances(e2, np.exp(log_k) * v)[1] + prior
+        return _axis_variances(e2, np.exp(log_k)[:, None, None] * v[None])[1] + prior
 
-    best = int(np.argmin([objective(float(np.log(kappa))) for kappa in grid]))
+    def objective(log_k: float) -> float:
+        return float(objectives(np.array([log_k]))[0])
+
+    best = int(np.argmin(objectives(np.log(grid))))
     if len(grid) > 1:
         lo, hi = grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)]
         refined = optimize.minimize_scalar(
@@ -120,27 +126,43 @@ def jitter_prior(
         kappa = float(np.exp(refined.x))
     else:
         kappa = float(grid[0])
-    s2, _ = _axis_variances(e2, kappa * v)
-    return JitterPrior(s2, kappa)
+    s2, _ = _axis_variances(e2, kappa * v[None])
+    return JitterPrior(s2[0], kappa)
 
 
-def _axis_variances(e2: np.ndarray, noise_A2: np.ndarray) -> tuple[np.ndarray, float]:
-    """ML ``s²`` per axis of ``ê ~ N(0, s² + noise)`` and the negative log-likelihood there."""
-    s2 = np.empty(2)
-    total = 0.0
-    for axis in range(2):
-        x, n = e2[:, axis], noise_A2[:, axis]
+_NEWTON_STEPS = 40
+"""Most Newton iterations of the ML ``s²``; from the moment estimate they converge to 1e-9
+relative in under ten."""
 
-        def nll(log_s2: float, x: np.ndarray = x, n: np.ndarray = n) -> float:
-            var = np.exp(log_s2) + n
-            return float(np.sum(np.log(var) + x / var))
 
-        top = np.log(max(float(np.mean(x)), _MIN_VARIANCE_A2) * 4.0)
-        fit = optimize.minimize_scalar(nll, bounds=(np.log(_MIN_VARIANCE_A2), top),
-                                       method="bounded", options={"xatol": 1e-6})
-        s2[axis] = max(float(np.exp(fit.x)), _MIN_VARIANCE_A2)
-        total += nll(np.log(s2[axis]))
-    return s2, total
+def _axis_variances(e2: np.ndarray, noise_A2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ML ``s²`` of ``ê ~ N(0, s² + noise)`` per axis and the negative log-likelihood there,
+    for a stack of noise models at once: ``e2`` (N, 2), ``noise_A2`` (M, N, 2) → ``s²`` (M, 2)
+    and the NLL (M,) summed over both axes.
+
+    Newton's method in ``s²`` (gradient ``Σ(w − x w²)``, curvature ``Σ(2x w³ − w²)``, ``w =
+    1/(s² + n)``; Fisher scoring, curvature ``Σw²``, where the curvature is not positive) from
+    the moment estimate, kept in ``[floor, 4 mean(x)]``: one vectorised pass for every ``κ`` of
+    the grid instead of a scalar search each, so the prior can be refitted every stage-2
+    iteration."""
+    x = e2[None, :, :]
+    floor = _MIN_VARIANCE_A2
+    top = np.maximum(np.mean(e2, axis=0) * 4.0, floor)[None, :]
+    s2 = np.clip(np.mean(x - noise_A2, axis=1), floor, top)
+    for _ in range(_NEWTON_STEPS):
+        w = 1.0 / (s2[:, None, :] + noise_A2)
+        w2 = w * w
+        gradient = np.sum(w - x * w2, axis=1)
+        curvature = np.sum(2.0 * x * w2 * w - w2, axis=1)
+        curvature = np.where(curvature > 0, curvature, np.sum(w2, axis=1))
+        updated = np.clip(s2 - gradient / curvature, floor, top)
+        if np.all(np.abs(updated - s2) <= 1e-9 * s2):
+            s2 = updated
+            break
+        s2 = updated
+    var = s2[:, None, :] + noise_A2
+    nll = np.sum(np.log(var) + x / var, axis=(1, 2))
+    return s2, nll
 
 
 def jitter_weights(prior: JitterPrior, variance_A2: np.ndarray) -> np.ndarray:
@@ -149,3 +171,14 @@ def jitter_weights(prior: JitterPrior, variance_A2: np.ndarray) -> np.ndarray:
     v = prior.information_factor * np.asarray(variance_A2, dtype=np.float64)
     s2 = np.asarray(prior.variance_A2, dtype=np.float64)[None, :]
     return np.where(np.isfinite(v), s2 / (s2 + np.where(np.isfinite(v), v, 0.0)), 0.0)
+
+
+def jitter_map_step(current_A: np.ndarray, step_A: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """The move ``w r − (1 − w) R`` (N, 2) Å of the unclaimed part ``R`` (``current_A``) that a GD
+    step ``r`` (``step_A``, its unclaimed part) would have moved to ``ê = R + r``: to the
+    posterior mean ``w ê`` (``weights`` from :func:`jitter_weights`). Where ``w = 1`` it is the
+    GD step; where ``w = 0`` it returns ``R`` to zero; ``R + step`` is ``w (R + r)``, so
+    repeated steps cannot grow ``R`` beyond what the data's estimate ``ê`` supports."""
+    w = np.asarray(weights, dtype=np.float64)
+    return w * np.asarray(step_A, dtype=np.float64) - (1.0 - w) * np.asarray(current_A,
+                                                                              dtype=np.float64)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from icgd_core.config import ReconstructionConfig
-from icgd_core.constraints import cramer_rao_A2, jitter_prior, jitter_weights
+from icgd_core.constraints import cramer_rao_A2, jitter_map_step, jitter_prior, jitter_weights
 from icgd_core.simulate import ErrorCase
 from icgd_core.simulate.writer import dataset_from_simulation
 from icgd_core.workflow import reconstruct
@@ -121,3 +121,47 @@ def test_icgd_beats_its_noise_blind_self_at_9000_electrons(make_simulation):
     residual = rms_error_A(result.positions_final_A, truth)
     assert residual <= BOUND_A, residual
     assert residual < 0.8 * rms_error_A(dataset.positions_nominal_A, truth), residual
+
+
+def test_map_step_walks_the_remainder_to_its_posterior_mean():
+    """Oracle of the stage-2 step: GD steps ``r = ê − R`` toward a fixed per-position estimate
+    ``ê`` move ``R`` to ``w ê`` (the posterior mean), not to ``ê``; ``w = 1`` is the GD step
+    itself and ``w = 0`` returns ``R`` to the raster at once."""
+    rng = np.random.default_rng(8)
+    estimate = rng.normal(0, 0.2, (50, 2))
+    weights = rng.uniform(0, 1, (50, 2))
+    current = rng.normal(0, 0.3, (50, 2))
+    for _ in range(3):
+        current = current + jitter_map_step(current, estimate - current, weights)
+    np.testing.assert_allclose(current, weights * estimate, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(jitter_map_step(current, estimate, np.ones((50, 2))), estimate)
+    np.testing.assert_array_equal(jitter_map_step(current, estimate, np.zeros((50, 2))), -current)
+
+
+def _non_affine_rms_A(positions_A, truth_A) -> float:
+    """RMS of what an affine map of the truth does not explain in ``positions_A − truth_A``."""
+    error = positions_A - truth_A
+    centred = np.column_stack([truth_A - truth_A.mean(axis=0), np.ones(len(truth_A))])
+    fit, *_ = np.linalg.lstsq(centred, error, rcond=None)
+    rest = error - centred @ fit
+    return float(np.sqrt(np.mean(np.sum(rest**2, axis=1))))
+
+
+def test_a_long_stage_2_does_not_walk_the_jitter_away_at_9000_electrons(make_simulation):
+    """``stage2_remainder = posterior`` on sharp columns in focus at 1e5 e/Å² (9000 electrons per
+    pattern), where one position's Cramér–Rao spread (~0.15 Å) is above the jitter's: a stage
+    2 of 300 iterations must leave the part of the error that no affine map explains below the
+    nominal raster's, as the posterior mean of a jitter the data barely resolve does. Applied
+    in full (``apply``) the unclaimed GD remainder follows the object's fit to the same noise
+    and ends above it (measured 0.44 Å, against 0.25 Å nominal and 0.21 Å here)."""
+    sim = make_simulation(ErrorCase.MIXTURE, scan_shape=(16, 16), dose=1e5, seed=1,
+                          oversample=2, column_sigma_A=0.15)
+    dataset = dataset_from_simulation(sim)
+    truth = dataset.positions_true_A
+    config = _config(sim, stage2_remainder="posterior")
+    config = config.model_copy(update={"schedule": config.schedule.model_validate(
+        {"A": 50, "B": 350, "C": 350, "final": 0})})
+    result = reconstruct(dataset, config)
+    nominal = _non_affine_rms_A(dataset.positions_nominal_A, truth)
+    at_b = _non_affine_rms_A(result.positions_final_A, truth)
+    assert at_b < nominal, (at_b, nominal)

@@ -12,7 +12,9 @@ The restructured workflow (engine state, run log and stage-B snapshot) reproduce
 the digests of commit 1533f89, before it; the engine of dd3ccd2, whose faster kernels round
 differently, changed them, and so did the fused window loops (Numba) that replaced its NumPy
 calls, which sum in another order; the one FFT module (``scipy.fft`` for the Bragg search, where
-``numpy.fft`` was) changed only ``k_cut``, by one unit in its last place. A deliberate
+``numpy.fft`` was) changed only ``k_cut``, by one unit in its last place; the jitter prior fitted
+by vectorised Newton steps instead of scalar searches (the same ``s²`` and ``κ`` to 1e-9
+relative) changed the two runs at 1e5 e/Å² in their last digits. A deliberate
 numerical change (engine, constraints, workflow) alters them: rerun ``python
 tests/core/test_workflow_identity.py`` (it prints the table), replace ``_EXPECTED`` in the same
 commit, and say in its message why they changed.
@@ -94,42 +96,42 @@ _EXPECTED = {
         "update_rms": "8bd3befb8644fc38",
     },
     "icgd_dose": {
-        "error": "1cc9c9c3a0a11f32",
+        "error": "148e32a4239ff08c",
         "history/stage1": "ed6d51484808e742",
         "history/stage2": "cd7903228b2fa2e1",
         "history/stage3": "5fb2fbf6603a923d",
-        "history/stage4": "4c1c31ca2cd8f7a1",
+        "history/stage4": "b4bc33eaf4c48883",
         "k_cut": "12c0b7f5e8f37777",
-        "object": "1fea11e249c14135",
+        "object": "79966f4af4a89026",
         "object_origin": "cff8f3a2d6d0b04a",
         "positions/calibrated": "ed6d51484808e742",
-        "positions/final": "4c1c31ca2cd8f7a1",
-        "probe": "bf5b918e14d44c8a",
+        "positions/final": "b4bc33eaf4c48883",
+        "probe": "0110448e573bc1e4",
         "shifts/affine": "cc38d20304696a8e",
         "shifts/hpf": "13d1b3c8850226ad",
         "shifts/line": "045b6efde45ffb1c",
         "shifts/lpf": "f3f91777dee8f262",
-        "shifts/unconstrained": "233ea2bb3ba2d8c7",
-        "update_rms": "1d60d0557b8f5323",
+        "shifts/unconstrained": "e0917a58270fe665",
+        "update_rms": "3e6f0b32d786b927",
     },
     "icgd_dose_resumed_stage3": {
-        "error": "1cc9c9c3a0a11f32",
+        "error": "148e32a4239ff08c",
         "history/stage1": "ed6d51484808e742",
         "history/stage2": "cd7903228b2fa2e1",
         "history/stage3": "5fb2fbf6603a923d",
-        "history/stage4": "4c1c31ca2cd8f7a1",
+        "history/stage4": "b4bc33eaf4c48883",
         "k_cut": "12c0b7f5e8f37777",
-        "object": "1fea11e249c14135",
+        "object": "79966f4af4a89026",
         "object_origin": "cff8f3a2d6d0b04a",
         "positions/calibrated": "ed6d51484808e742",
-        "positions/final": "4c1c31ca2cd8f7a1",
-        "probe": "bf5b918e14d44c8a",
+        "positions/final": "b4bc33eaf4c48883",
+        "probe": "0110448e573bc1e4",
         "shifts/affine": "cc38d20304696a8e",
         "shifts/hpf": "13d1b3c8850226ad",
         "shifts/line": "045b6efde45ffb1c",
         "shifts/lpf": "f3f91777dee8f262",
-        "shifts/unconstrained": "233ea2bb3ba2d8c7",
-        "update_rms": "1d60d0557b8f5323",
+        "shifts/unconstrained": "e0917a58270fe665",
+        "update_rms": "3e6f0b32d786b927",
     },
     "icgd_hold_stage2low": {
         "error": "49bf5a8207100110",
