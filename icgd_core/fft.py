@@ -33,6 +33,7 @@ __all__ = [
     "fftshift",
     "idctn",
     "ifft2",
+    "ifftshift",
 ]
 
 Norm = Literal["ortho", "backward"]
@@ -158,6 +159,11 @@ def fftshift(a: np.ndarray, axes: int | tuple[int, ...] = (-2, -1)) -> np.ndarra
     """``a`` with the zero frequency moved from index 0 to the centre of ``axes`` (for display
     and for detector frames, which store it there)."""
     return np.fft.fftshift(a, axes=axes)
+
+
+def ifftshift(a: np.ndarray, axes: int | tuple[int, ...] = (-2, -1)) -> np.ndarray:
+    """The inverse of :func:`fftshift`: the centre of ``axes`` moved to index 0."""
+    return np.fft.ifftshift(a, axes=axes)
 
 
 def fftfreq_grid(shape: tuple[int, int], spacing: float = 1.0) -> tuple[np.ndarray, np.ndarray]:

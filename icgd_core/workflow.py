@@ -34,6 +34,7 @@ from icgd_core.config import (
     LowFrequencySource,
     Mode,
     NoiseModel,
+    ProbeDuringAffine,
     ReconstructionConfig,
     Stage2Remainder,
 )
@@ -57,6 +58,7 @@ from icgd_core.engine import (
     UpsampleDecision,
     ensure_margin,
     epie_iteration,
+    keep_quadratic_phase,
 )
 from icgd_core.io import Dataset
 from icgd_core.workflow_stages import (
@@ -72,8 +74,8 @@ from icgd_core.workflow_start import (
     check_counts,
     decide_upsample,
     initial_checkpoint,
-    probe_hold_reason,
     rms_A,
+    stage2_probe,
     transpose_patterns,
 )
 from icgd_core.workflow_types import (
@@ -114,7 +116,7 @@ class _Run:
         self.log: RunLog = checkpoint.log
         self.stage_b: StageBSnapshot | None = checkpoint.stage_b
         self.k_cut: float | None = checkpoint.k_cut_invA
-        self.probe_hold = probe_hold_reason(config, plan.noise_model)
+        self.stage2_probe = stage2_probe(config, plan.noise_model)
         self.table = stage_table(config, self.log.stage_ends)  # the boundaries reached so far
 
     @property
@@ -349,7 +351,8 @@ class _Run:
         update_probe = (
             cfg.engine.beta > 0
             and self.iteration >= cfg.engine.probe_update_start
-            and not (span.holds_probe and self.probe_hold is not None)
+            and not (span.follows_affine_probe
+                     and self.stage2_probe.choice is ProbeDuringAffine.HOLD)
         )
         result = epie_iteration(
             self.plan,
@@ -359,7 +362,12 @@ class _Run:
             update_probe=update_probe,
             position_step=cfg.positions if moves else None,
         )
-        self.state = result.state
+        state = result.state
+        # Kept wherever positions move (stages 2 and 3): the degeneracy is with the scan's scale.
+        if update_probe and moves and self.stage2_probe.choice is ProbeDuringAffine.KEEP_DEFOCUS:
+            state = dataclasses.replace(state, probe=keep_quadratic_phase(
+                self.state.probe, state.probe, float(state.pixel_size_A)))
+        self.state = state
         update = self._position_update(span, result.shifts_A, result.gd_denominator)
         update = update + restart_update
         self.log = self.log.recorded(float(result.error), rms_A(update))
@@ -491,8 +499,8 @@ def reconstruct(
             update_rms = run.step(span)
             ended_early = run.close_stage(span)
             run.log = run.log.timed(stage_name, time.perf_counter() - started)
-            holds = span.holds_probe and run.iteration == span.first + 1
-            for note in filter(None, (run.probe_hold if holds else None, ended_early)):
+            entered = span.follows_affine_probe and run.iteration == span.first + 1
+            for note in filter(None, (run.stage2_probe.note if entered else None, ended_early)):
                 message = note if message is None else f"{message}; {note}"
             if callback is not None:
                 now = span_at(run.table, run.iteration - 1)  # its end as recorded, if it ended

@@ -49,15 +49,16 @@ class PositionPolicy(StrEnum):
 
 @dataclass(frozen=True)
 class StageSpan:
-    """One stage of a run: global iterations ``[first, end)`` and its rules. ``holds_probe``:
-    the probe is held here when ``affine.probe`` asks for it."""
+    """One stage of a run: global iterations ``[first, end)`` and its rules.
+    ``follows_affine_probe``: the probe is treated here as ``affine.probe`` says (held, or
+    refined with its defocus kept)."""
 
     stage: Stage
     first: int
     end: int
     on_entry: EntryAction
     positions: PositionPolicy
-    holds_probe: bool = False
+    follows_affine_probe: bool = False
 
 
 def stage_plan(config: ReconstructionConfig) -> tuple[tuple[Stage, int, int], ...]:
@@ -86,7 +87,7 @@ def total_iterations(config: ReconstructionConfig) -> int:
 def _rules(
     mode: Mode, with_stage3: bool
 ) -> dict[Stage, tuple[EntryAction, PositionPolicy, bool]]:
-    """Per stage of ``mode``: (entry action, position policy, holds the probe).
+    """Per stage of ``mode``: (entry action, position policy, follows ``affine.probe``).
     ``with_stage3``: the plan runs a stage 3 (else stage 4 has no snapshot to restart from)."""
     fixed = (EntryAction.NONE, PositionPolicy.FIXED, False)
     if mode is Mode.ICGD:

@@ -4,7 +4,7 @@
 
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -32,11 +32,12 @@ from icgd_core.workflow_types import ProgressReport, RunLog, Stage
 
 __all__ = [
     "SHIFT_CLASSES",
+    "Stage2Probe",
     "check_counts",
     "decide_upsample",
     "initial_checkpoint",
-    "probe_hold_reason",
     "rms_A",
+    "stage2_probe",
     "transpose_patterns",
 ]
 
@@ -54,30 +55,45 @@ def _defocus_over_depth(config: ReconstructionConfig) -> float:
     return abs(exp.defocus_A) / depth_of_field_A(exp.energy_eV, exp.semiangle_mrad)
 
 
-def probe_hold_reason(config: ReconstructionConfig, noise_model: NoiseModel) -> str | None:
-    """Why ``icgd``'s stage 2 holds the probe (``affine.probe``), or none when it refines it.
+class Stage2Probe(NamedTuple):
+    """What ``icgd`` does with the probe while positions move (:func:`stage2_probe`)."""
+
+    choice: ProbeDuringAffine
+    """``refine``, ``hold`` or ``keep_defocus`` (``auto`` resolved)."""
+    note: str | None
+    """For the progress report at stage 2's start; none when the probe is simply refined."""
+
+
+def stage2_probe(config: ReconstructionConfig, noise_model: NoiseModel) -> Stage2Probe:
+    """How ``icgd`` treats the probe while positions move (``affine.probe``), ``auto`` resolved.
 
     ``auto`` holds it on counted data (``noise_model`` ``poisson``) when the defocus exceeds
-    the probe's depth of field ``λ / α²`` (see :class:`~icgd_core.config.ProbeDuringAffine`).
+    the probe's depth of field ``λ / α²``, and refines it otherwise (see
+    :class:`~icgd_core.config.ProbeDuringAffine`). Outside ``icgd`` with the affine constraint
+    and a probe step, the probe is refined as everywhere.
     """
     choice = config.affine.probe
+    refine = Stage2Probe(ProbeDuringAffine.REFINE, None)
     if config.mode is not Mode.ICGD or not config.affine.enabled or config.engine.beta == 0:
-        return None
+        return refine
     if choice is ProbeDuringAffine.REFINE:
-        return None
+        return refine
     if choice is ProbeDuringAffine.HOLD:
-        return "affine.probe = hold: the probe is held during stage 2"
+        return Stage2Probe(choice, "affine.probe = hold: the probe is held during stage 2")
+    if choice is ProbeDuringAffine.KEEP_DEFOCUS:
+        return Stage2Probe(choice, "affine.probe = keep_defocus: the probe is refined while "
+                           "positions move with its defocus and astigmatism kept")
     if choice is ProbeDuringAffine.AUTO:
         exp = config.experiment
         depth_A = depth_of_field_A(exp.energy_eV, exp.semiangle_mrad)
         if noise_model is not NoiseModel.POISSON or _defocus_over_depth(config) <= 1.0:
-            return None
-        return (
+            return refine
+        return Stage2Probe(ProbeDuringAffine.HOLD, (
             f"affine.probe = auto: the probe is held during stage 2, because the data are "
             f"counted and the defocus ({exp.defocus_A:g} Å) exceeds the probe's depth of field "
             f"({depth_A:.0f} Å), where a change of the probe's defocus and a uniform scaling of "
             "the scan look alike and shot noise drives both"
-        )
+        ))
     raise ValueError(f"unknown affine.probe {choice!r}")
 
 

@@ -172,6 +172,19 @@ class ProbeDuringAffine(StrEnum):
     """The probe stays as it is in stage 2 and is refined again from stage 3 on."""
     REFINE = "refine"
     """The probe is refined in stage 2 as in every other stage (the paper)."""
+    KEEP_DEFOCUS = "keep_defocus"
+    """The probe is refined wherever positions move (stages 2 and 3), but what each pass
+    changes of its defocus and two-fold astigmatism (the quadratic phase of its spectrum,
+    which mimics a scaling or shear of the scan) is taken off again
+    (:func:`icgd_core.engine.keep_quadratic_phase`). It removes the runaway of ``refine``: on
+    a Poisson sample of the shared 150 Å file at 1e6 e/Å² (A 10 / B 1100 / C 1150 / final 10)
+    the refined probe's scale went −0.2 % at iteration 100, −1 % at 800, −11 % at 1000, 0.51 Å
+    RMS at the end; kept in stage 2 (that run's 50 stage-3 iterations refined it freely),
+    +1.5 %, +0.3 %, +0.2 %, 0.015 Å. Against ``hold`` on that sample: the paper's schedule 0.020
+    Å (with A 10) against 0.016 Å; A 10 / B 80 / C 110 / final 10, 0.061
+    against 0.073 Å at 1e6 e/Å² and 0.096 against 0.095 Å at 1e5. Kept in stage 2 only, the
+    short schedule ended at 0.034 / 0.072 Å but the paper's at 0.031 Å, the free probe of
+    stage 3 letting the scale drift again (−0.07 % at B, −0.67 % at C)."""
 
 
 class AffineConfig(_Strict):

@@ -12,6 +12,7 @@ from .epie import EpiePlan, IterationResult, epie_iteration
 from .gradient import gd_step, gradient_terms
 from .grid import HALO_PX, ObjectGrid, Windows, check_inside, object_grid, windows
 from .metrics import fourier_error, phase_correlation, remove_plane, scan_mask
+from .probe_phase import keep_quadratic_phase
 from .state import EngineState, ensure_margin, initial_object, initial_state
 from .upsampling import UpsampleDecision, beyond_edge_counts, choose_upsample
 
@@ -38,6 +39,7 @@ __all__ = [
     "gradient_terms",
     "initial_object",
     "initial_state",
+    "keep_quadratic_phase",
     "make_batches",
     "object_grid",
     "phase_correlation",

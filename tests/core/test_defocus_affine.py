@@ -24,7 +24,7 @@ from icgd_core.config import NoiseModel, ProbeDuringAffine, ReconstructionConfig
 from icgd_core.simulate import CrystalParams, ErrorCase, SimulationParams, simulate
 from icgd_core.simulate.writer import dataset_from_simulation
 from icgd_core.workflow import reconstruct
-from icgd_core.workflow_start import probe_hold_reason
+from icgd_core.workflow_start import stage2_probe
 
 SCHEDULE = {"A": 10, "B": 60, "C": 80, "final": 10}
 
@@ -51,6 +51,10 @@ def defocused():
     return sim, dataset_from_simulation(sim)
 
 
+def _held(config: ReconstructionConfig, noise_model: NoiseModel) -> bool:
+    return stage2_probe(config, noise_model).choice is ProbeDuringAffine.HOLD
+
+
 def _run(sim, dataset, probe: ProbeDuringAffine, **engine):
     base = sim.to_config().model_dump(mode="json")
     base.update(schedule=SCHEDULE, calibration={"enabled": False}, mode="icgd")
@@ -71,7 +75,7 @@ def test_a_defocused_probe_is_held_and_the_scan_scale_stays_put(defocused):
     start_affine = _affine_part_A(nominal - true, nominal)
 
     config, held, messages = _run(sim, dataset, ProbeDuringAffine.AUTO)
-    assert probe_hold_reason(config, NoiseModel.POISSON) is not None
+    assert _held(config, NoiseModel.POISSON)
     assert any("held during stage 2" in m for m in messages), messages
     assert _rms_A(held.positions_final_A - true) < start
     assert _affine_part_A(held.positions_final_A - true, nominal) < start_affine
@@ -96,12 +100,51 @@ def test_auto_holds_only_a_defocused_probe_on_counted_data(defocused):
                             (-1.1 * depth_A, True)):
         base["experiment"]["defocus_A"] = defocus_A
         config = ReconstructionConfig.model_validate(base)
-        assert (probe_hold_reason(config, NoiseModel.POISSON) is not None) is held, defocus_A
-        assert probe_hold_reason(config, NoiseModel.AMPLITUDE) is None, defocus_A
+        assert _held(config, NoiseModel.POISSON) is held, defocus_A
+        assert not _held(config, NoiseModel.AMPLITUDE), defocus_A
     base["experiment"]["defocus_A"] = 0.0
     base["affine"]["probe"] = "hold"
     config = ReconstructionConfig.model_validate(base)
-    assert probe_hold_reason(config, NoiseModel.AMPLITUDE) is not None
+    assert _held(config, NoiseModel.AMPLITUDE)
     base["mode"] = "gd"
     config = ReconstructionConfig.model_validate(base)
-    assert probe_hold_reason(config, NoiseModel.POISSON) is None
+    assert not _held(config, NoiseModel.POISSON)
+
+
+def _quadratic_change(before: np.ndarray, after: np.ndarray, pixel_size_A: float) -> float:
+    """Weighted RMS (rad) over the aperture of the quadratic part of the spectra's phase
+    change from ``before`` to ``after`` (probes centred at ``K//2``)."""
+    a = np.fft.fft2(np.fft.ifftshift(before.astype(np.complex128)))
+    b = np.fft.fft2(np.fft.ifftshift(after.astype(np.complex128)))
+    weight = np.abs(a) * np.abs(b)
+    used = weight > 1e-3 * weight.max()
+    ky, kx = np.meshgrid(*(np.fft.fftfreq(n, pixel_size_A) for n in a.shape), indexing="ij")
+    quadratic = np.stack([ky[used] ** 2, kx[used] ** 2, ky[used] * kx[used]], axis=1)
+    design = np.column_stack([np.ones(used.sum()), ky[used], kx[used], quadratic])
+    root = np.sqrt(weight[used])
+    coef, *_ = np.linalg.lstsq(design * root[:, None],
+                               np.angle(b * np.conj(a))[used] * root, rcond=None)
+    fitted = quadratic @ coef[3:]
+    return float(np.sqrt(np.sum(weight[used] * fitted**2) / np.sum(weight[used])))
+
+
+def test_stage_2_keeps_the_probe_s_defocus_and_astigmatism(defocused):
+    """The workflow applies ``keep_defocus`` in stage 2: from A to B the probe's quadratic phase
+    changes by under a twentieth of what it does when refined the same way (float32 rounding
+    of the complex64 probe is what is left)."""
+    sim, dataset = defocused
+
+    def probe_after(choice: ProbeDuringAffine, b: int) -> np.ndarray:
+        base = sim.to_config().model_dump(mode="json")
+        base.update(schedule={"A": 10, "B": b, "C": b, "final": 0},
+                    calibration={"enabled": False}, mode="icgd")
+        base["affine"]["probe"] = choice.value
+        base["hpf"]["enabled"] = False
+        return reconstruct(dataset, ReconstructionConfig.model_validate(base)).probe
+
+    at_a = probe_after(ProbeDuringAffine.KEEP_DEFOCUS, 10)
+    pixel_A = sim.pixel_size_A
+    kept = _quadratic_change(at_a, probe_after(ProbeDuringAffine.KEEP_DEFOCUS, 40), pixel_A)
+    refined = _quadratic_change(at_a, probe_after(ProbeDuringAffine.REFINE, 40), pixel_A)
+    assert refined > 1e-3, refined
+    assert kept < 0.05 * refined, (kept, refined)  # measured 0.0002 against 0.0116 rad

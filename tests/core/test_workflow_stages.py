@@ -28,7 +28,7 @@ def _config(mode: str, hpf: bool = True) -> ReconstructionConfig:
 
 
 def _rules(config: ReconstructionConfig) -> list[tuple[Stage, EntryAction, PositionPolicy, bool]]:
-    return [(s.stage, s.on_entry, s.positions, s.holds_probe) for s in stage_table(config)]
+    return [(s.stage, s.on_entry, s.positions, s.follows_affine_probe) for s in stage_table(config)]
 
 
 def test_icgd_takes_b_on_entering_stage3_and_restarts_from_it_in_stage4():
