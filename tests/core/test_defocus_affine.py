@@ -9,7 +9,9 @@ position, seed 7; A 10 / B 60 / C 80 / final 10; calibration off). Measured: the
 raster's error is 0.262 Å RMS, of which the affine part is 0.122 Å; refining the probe in
 stage 2 with the full step (β = 0.2) grew the affine part to 0.31 Å (worse than doing
 nothing); with the step capped by the counts (``engine.probe_electrons``, 0.050 here) refining
-it ends at 0.063 Å and holding it at 0.035 Å.
+it ends at 0.026 Å, refining it with its defocus and astigmatism kept at 0.026 Å and holding it
+at 0.045 Å (on this short stage 2; over the paper's long one the refined probe's scale runs
+away, see :class:`~icgd_core.config.ProbeDuringAffine`).
 
 The assertions are the issue's "never worse", for the whole error and for its affine part: the
 class the constraint pools must end closer to the truth than the nominal raster.
@@ -85,7 +87,7 @@ def test_a_defocused_probe_is_held_and_the_scan_scale_stays_put(defocused):
     _, refined, _ = _run(sim, dataset, ProbeDuringAffine.REFINE, probe_electrons=None)
     assert _affine_part_A(refined.positions_final_A - true, nominal) > start_affine
     # The probe step that follows the counts (0.050 here, engine.probe_electrons) prevents it
-    # on its own; the hold still ends closer (0.035 against 0.063 Å of affine part).
+    # on its own on this short stage 2 (0.026 Å of affine part, the hold 0.045 Å).
     _, capped, _ = _run(sim, dataset, ProbeDuringAffine.REFINE)
     assert _affine_part_A(capped.positions_final_A - true, nominal) < start_affine
 
