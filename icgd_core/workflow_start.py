@@ -67,9 +67,8 @@ class Stage2Probe(NamedTuple):
 def stage2_probe(config: ReconstructionConfig, noise_model: NoiseModel) -> Stage2Probe:
     """How ``icgd`` treats the probe while positions move (``affine.probe``), ``auto`` resolved.
 
-    ``auto`` keeps its defocus and astigmatism (``keep_defocus``) on counted data
-    (``noise_model`` ``poisson``) when the defocus exceeds the probe's depth of field
-    ``λ / α²``, and refines it otherwise (see
+    ``auto`` holds it on counted data (``noise_model`` ``poisson``) when the defocus exceeds
+    the probe's depth of field ``λ / α²``, and refines it otherwise (see
     :class:`~icgd_core.config.ProbeDuringAffine`). Outside ``icgd`` with the affine constraint
     and a probe step, the probe is refined as everywhere.
     """
@@ -89,12 +88,11 @@ def stage2_probe(config: ReconstructionConfig, noise_model: NoiseModel) -> Stage
         depth_A = depth_of_field_A(exp.energy_eV, exp.semiangle_mrad)
         if noise_model is not NoiseModel.POISSON or _defocus_over_depth(config) <= 1.0:
             return refine
-        return Stage2Probe(ProbeDuringAffine.KEEP_DEFOCUS, (
-            f"affine.probe = auto: the probe is refined while positions move with its defocus "
-            f"and astigmatism kept, because the data are counted and the defocus "
-            f"({exp.defocus_A:g} Å) exceeds the probe's depth of field ({depth_A:.0f} Å), where "
-            "a change of the probe's defocus and a uniform scaling of the scan look alike and "
-            "shot noise drives both"
+        return Stage2Probe(ProbeDuringAffine.HOLD, (
+            f"affine.probe = auto: the probe is held during stage 2, because the data are "
+            f"counted and the defocus ({exp.defocus_A:g} Å) exceeds the probe's depth of field "
+            f"({depth_A:.0f} Å), where a change of the probe's defocus and a uniform scaling of "
+            "the scan look alike and shot noise drives both"
         ))
     raise ValueError(f"unknown affine.probe {choice!r}")
 

@@ -151,23 +151,23 @@ class ProbeDuringAffine(StrEnum):
     """Whether ``icgd``'s stage 2 (the affine, line and LPF constraints) also refines the probe."""
 
     AUTO = "auto"
-    """``keep_defocus`` on counted data (the ``poisson`` noise model) when the probe is defocused
+    """``hold`` on counted data (the ``poisson`` noise model) when the probe is defocused
     beyond its depth of field (``|defocus| > λ / α²``), else ``refine``. With a defocused probe
     a change of its defocus and a uniform scaling of the scan (with the object) give nearly
     the same patterns, and a probe refined while the affine constraint amplifies the shifts'
-    uniform part lets the scan's scale follow it: through the paper's 1800 stage-2 iterations
-    on a Poisson sample of the shared 150 Å multislice file at 1e6 e/Å² (grid of the detector)
-    the refined probe and the scale ran away together (−0.9 % at iteration 800, −20 % at the
-    end, 0.82 Å RMS against 0.343 Å nominal). Keeping the defocus stops that and lets stage 2
-    converge the scale; holding the probe stops it too but leaves the scale where stage 1 put
-    it (+3.2 % through all of stage 2) for stage 3 to mend. Measured on that sample, kept
-    against held (A 10 in both): paper schedule 0.020 against 0.028 Å; A 10 / B 80 / C 110 /
-    final 10, 0.061 against 0.073 Å at 1e6 e/Å² and 0.096 against 0.095 Å at 1e5; on
-    simulated 16×16 scans at 100 and 200 Å (short schedule, 1e6 and 1e5 e/Å²) within 0.002 Å
-    of each other, the affine part halved. Refining freely is the best choice on a short stage
-    2 (0.016 / 0.042 Å there) but not on a long one, so ``auto`` keeps the defocus. Noise-free
-    data keep the probe refined: on the shared 150 Å file refined ends at 0.0012 Å, kept
-    defocus 0.0023 Å, held 0.062 Å."""
+    uniform part lets the scan's scale follow it. With the full step β that happens within 50
+    iterations at 1e5 e/Å² (16 × 16 simulated mixture, sharp columns, 200 Å, A 10 / B 60 / C 80
+    / final 10: affine part 0.12 Å nominal → 0.32 Å); the probe step that follows the counts
+    (``engine.probe_electrons``) stops that one, and on short schedules refining is then the
+    better choice (a Poisson sample of the shared 150 Å multislice file, grid of the detector,
+    A 10 / B 80 / C 110 / final 10, held → refined: 0.073 → 0.016 Å at 1e6 e/Å², 0.095 → 0.042
+    Å at 1e5). Through the paper's 1800 stage-2 iterations, though, the refined probe and the
+    scale drift together and then run away at 1e6 e/Å², where the step is not capped: scale
+    −0.25 % at iteration 100, −0.9 % at 800, −9 % at 1000, −20 % at the end, 0.82 Å RMS
+    (nominal 0.343 Å). Held, the scale waits at +3.1 % through stage 2 and stage 3 removes it:
+    0.016 Å at the end. So ``auto`` holds: it never ends far from the truth. (At 1e5 e/Å², where
+    the step is capped, refined ends at 0.043 Å with the paper schedule.) Noise-free data keep
+    the probe refined: on the shared 150 Å file refined ends at 0.0012 Å, held at 0.062 Å."""
     HOLD = "hold"
     """The probe stays as it is in stage 2 and is refined again from stage 3 on."""
     REFINE = "refine"
@@ -177,11 +177,16 @@ class ProbeDuringAffine(StrEnum):
     changes of its defocus and two-fold astigmatism (the quadratic phase of its spectrum,
     which mimics a scaling or shear of the scan) is taken off again
     (:func:`icgd_core.engine.keep_quadratic_phase`). It removes the runaway of ``refine``: on
-    the 150 Å sample of :attr:`AUTO` at 1e6 e/Å² (A 10 / B 1100 / C 1150 / final 10) the refined
-    probe's scale went −0.2 % at iteration 100, −1 % at 800, −11 % at 1000, 0.51 Å RMS at the
-    end; kept, +1.5 %, +0.3 %, +0.2 %, 0.015 Å. Kept in stage 2 only, the short schedule ended
-    at 0.034 / 0.072 Å but the paper's at 0.031 Å, the free probe of stage 3 letting the scale
-    drift again (−0.07 % at B, −0.67 % at C)."""
+    a Poisson sample of the shared 150 Å file at 1e6 e/Å² (A 10 / B 1100 / C 1150 / final 10)
+    the refined probe's scale went −0.2 % at iteration 100, −1 % at 800, −11 % at 1000, 0.51 Å
+    RMS at the end; kept in stage 2 (that run's 50 stage-3 iterations refined it freely),
+    +1.5 %, +0.3 %, +0.2 %, 0.015 Å. Against ``hold`` on that sample (A 10 in both): the paper's
+    schedule 0.020 against 0.028 Å at 1e6 e/Å² but 0.070 against 0.047 Å at 1e5, where the
+    kept defocus holds the scale at +1.3 % to the end while the held run's free probe of
+    stage 3 takes +3.2 % to +0.1 %; A 10 / B 80 / C 110 / final 10, 0.061 against 0.073 Å at
+    1e6 e/Å² and 0.096 against 0.095 Å at 1e5. Kept in stage 2 only, the
+    short schedule ended at 0.034 / 0.072 Å but the paper's at 0.031 Å, the free probe of
+    stage 3 letting the scale drift again (−0.07 % at B, −0.67 % at C)."""
 
 
 class AffineConfig(_Strict):
@@ -192,12 +197,12 @@ class AffineConfig(_Strict):
     weight: Annotated[float, Field(gt=0, le=50)] = 4.0
     """W_A: weight of the fitted affine component; (0, 50]."""
     probe: ProbeDuringAffine = ProbeDuringAffine.AUTO
-    """How ``icgd`` treats the probe while positions move: ``auto`` keeps its defocus and
-    astigmatism on counted data when the defocus exceeds the probe's depth of field λ/α²
-    (there a defocus change and a scan scaling look alike, and over a long stage 2 the affine
-    constraint follows the probe's drift; see :attr:`ProbeDuringAffine.AUTO` for the
-    measurements), else refines it; ``keep_defocus``; ``hold`` (stage 2 only); ``refine`` (the
-    paper; better on counted defocused data with a stage 2 of under a hundred iterations)."""
+    """Whether ``icgd``'s stage 2 refines the probe: ``auto`` holds it on counted data when the
+    defocus exceeds the probe's depth of field λ/α² (there a defocus change and a scan scaling
+    look alike, and over a long stage 2 the affine constraint follows the probe's drift; see
+    :attr:`ProbeDuringAffine.AUTO` for the measurements), else refines it; ``hold``; ``refine``
+    (the paper; better on counted defocused data with a stage 2 of under a hundred
+    iterations)."""
 
 
 class LineConfig(_Strict):

@@ -1,5 +1,4 @@
-"""A defocused probe keeps its defocus while the positions move (``affine.probe = auto`` →
-``keep_defocus``).
+"""A defocused probe is held while stage 2's affine constraint runs (``affine.probe = auto``).
 
 With a defocused probe, a change of its defocus and a uniform scaling of the scan (with the
 object) give nearly the same patterns. If stage 2 refines the probe while the affine
@@ -54,8 +53,8 @@ def defocused():
     return sim, dataset_from_simulation(sim)
 
 
-def _kept(config: ReconstructionConfig, noise_model: NoiseModel) -> bool:
-    return stage2_probe(config, noise_model).choice is ProbeDuringAffine.KEEP_DEFOCUS
+def _held(config: ReconstructionConfig, noise_model: NoiseModel) -> bool:
+    return stage2_probe(config, noise_model).choice is ProbeDuringAffine.HOLD
 
 
 def _run(sim, dataset, probe: ProbeDuringAffine, **engine):
@@ -71,19 +70,19 @@ def _run(sim, dataset, probe: ProbeDuringAffine, **engine):
 
 
 @pytest.mark.slow
-def test_a_defocused_probe_keeps_its_defocus_and_the_scan_scale_stays_put(defocused):
+def test_a_defocused_probe_is_held_and_the_scan_scale_stays_put(defocused):
     sim, dataset = defocused
     true, nominal = dataset.positions_true_A, dataset.positions_nominal_A
     start = _rms_A(nominal - true)
     start_affine = _affine_part_A(nominal - true, nominal)
 
-    config, kept, messages = _run(sim, dataset, ProbeDuringAffine.AUTO)
-    assert _kept(config, NoiseModel.POISSON)
-    assert any("defocus and astigmatism kept" in m for m in messages), messages
-    assert _rms_A(kept.positions_final_A - true) < start
-    assert _affine_part_A(kept.positions_final_A - true, nominal) < start_affine
+    config, held, messages = _run(sim, dataset, ProbeDuringAffine.AUTO)
+    assert _held(config, NoiseModel.POISSON)
+    assert any("held during stage 2" in m for m in messages), messages
+    assert _rms_A(held.positions_final_A - true) < start
+    assert _affine_part_A(held.positions_final_A - true, nominal) < start_affine
 
-    # The failure it prevents: refined in stage 2 with the full step β = 0.2 (the probe
+    # The failure the hold prevents: refined in stage 2 with the full step β = 0.2 (the probe
     # averaging the noise of about 9 patterns), the probe drags the scale along.
     _, refined, _ = _run(sim, dataset, ProbeDuringAffine.REFINE, probe_electrons=None)
     assert _affine_part_A(refined.positions_final_A - true, nominal) > start_affine
@@ -93,28 +92,25 @@ def test_a_defocused_probe_keeps_its_defocus_and_the_scan_scale_stays_put(defocu
     assert _affine_part_A(capped.positions_final_A - true, nominal) < start_affine
 
 
-def test_auto_keeps_the_defocus_only_of_a_defocused_probe_on_counted_data(defocused):
+def test_auto_holds_only_a_defocused_probe_on_counted_data(defocused):
     """Noise-free data keep the probe refined at any defocus: on the shared 150 Å multislice
-    file refining it reaches 0.0012 Å, keeping its defocus 0.0023 Å, holding it 0.062 Å."""
+    file holding it ends at 0.062 Å where refining it reaches 0.0012 Å."""
     sim, _ = defocused
     base = sim.to_config().model_dump(mode="json")
     depth_A = 0.041757 / 0.030**2  # λ / α² at 80 keV, 30 mrad: 46 Å
-    for defocus_A, kept in ((0.0, False), (0.9 * depth_A, False), (1.1 * depth_A, True),
+    for defocus_A, held in ((0.0, False), (0.9 * depth_A, False), (1.1 * depth_A, True),
                             (-1.1 * depth_A, True)):
         base["experiment"]["defocus_A"] = defocus_A
         config = ReconstructionConfig.model_validate(base)
-        assert _kept(config, NoiseModel.POISSON) is kept, defocus_A
-        assert not _kept(config, NoiseModel.AMPLITUDE), defocus_A
+        assert _held(config, NoiseModel.POISSON) is held, defocus_A
+        assert not _held(config, NoiseModel.AMPLITUDE), defocus_A
     base["experiment"]["defocus_A"] = 0.0
     base["affine"]["probe"] = "hold"
     config = ReconstructionConfig.model_validate(base)
-    assert stage2_probe(config, NoiseModel.AMPLITUDE).choice is ProbeDuringAffine.HOLD
-    base["affine"]["probe"] = "keep_defocus"
-    config = ReconstructionConfig.model_validate(base)
-    assert _kept(config, NoiseModel.AMPLITUDE)
+    assert _held(config, NoiseModel.AMPLITUDE)
     base["mode"] = "gd"
     config = ReconstructionConfig.model_validate(base)
-    assert not _kept(config, NoiseModel.POISSON)
+    assert not _held(config, NoiseModel.POISSON)
 
 
 def _quadratic_change(before: np.ndarray, after: np.ndarray, pixel_size_A: float) -> float:
