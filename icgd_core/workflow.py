@@ -184,14 +184,24 @@ class _Run:
             update_object=False,
             update_probe=False, position_step=self.config.positions,
         )
-        reference = self.checkpoint.positions_calibrated_A
         last_pieces = self._pieces(self._stage_length(Stage.STAGE2) - 1)  # as stage 2 ended
-        deviation = self._unclaimed(target_A - reference, reference, last_pieces)
-        if probe.gd_denominator is None:
-            raise ValueError("the engine returned no GD denominator for a position step")
-        bound = cramer_rao_A2(probe.gd_denominator, float(self.state.pixel_size_A))
-        weight = jitter_weights(jitter_prior(deviation, bound), bound)
+        deviation = self._unclaimed_deviation(target_A, last_pieces)
+        weight = self._posterior_weights(deviation, probe.gd_denominator)
         return -(1.0 - weight) * deviation
+
+    def _unclaimed_deviation(self, positions_A: np.ndarray, pieces: int) -> np.ndarray:
+        """The part of ``positions_A − calibrated raster`` that no constraint class claims."""
+        reference = self.checkpoint.positions_calibrated_A
+        return self._unclaimed(positions_A - reference, reference, pieces)
+
+    def _posterior_weights(self, estimate_A: np.ndarray,
+                           denominator: np.ndarray | None) -> np.ndarray:
+        """The jitter prior's posterior-mean weights ``s² / (s² + κ v)`` (N, 2) for the
+        per-position estimates ``estimate_A``, ``v`` from EQ5's Σ|g|² (``denominator``)."""
+        if denominator is None:
+            raise ValueError("the engine returned no GD denominator for a position step")
+        bound = cramer_rao_A2(denominator, float(self.state.pixel_size_A))
+        return jitter_weights(jitter_prior(estimate_A, bound), bound)
 
     def _map_remainder(self, residual_A: np.ndarray, denominator: np.ndarray | None,
                        pieces: int) -> np.ndarray:
@@ -208,15 +218,11 @@ class _Run:
         with the true object), but ``ê = R + 4r`` carries four times the step's fluctuation
         from pass to pass, and the weights then follow it: after 300 stage-2 iterations on the
         test's 16×16 scan at 1e5 e/Å² that left 0.57 Å where this leaves 0.21 Å (nominal 0.25
-        Å); the cost is a slower approach on short schedules.
-        Without it ``R`` follows the object's fit to the same noise and random-walks away.
+        Å); the cost is a slower approach on short schedules. Without the step ``R`` follows
+        the object's fit to the same noise and random-walks away.
         """
-        if denominator is None:
-            raise ValueError("the engine returned no GD denominator for a position step")
-        reference = self.checkpoint.positions_calibrated_A
-        current = self._unclaimed(self.state.positions_A - reference, reference, pieces)
-        bound = cramer_rao_A2(denominator, float(self.state.pixel_size_A))
-        weight = jitter_weights(jitter_prior(current + residual_A, bound), bound)
+        current = self._unclaimed_deviation(self.state.positions_A, pieces)
+        weight = self._posterior_weights(current + residual_A, denominator)
         return jitter_map_step(current, residual_A, weight)
 
     def _constrained_update(self, d: np.ndarray, stage_iteration: int,
