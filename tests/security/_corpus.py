@@ -14,6 +14,7 @@ Imported as ``_corpus`` (the folder of this module is put on ``sys.path`` by its
 
 from __future__ import annotations
 
+import re
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -93,12 +94,16 @@ def plant_secret(folder: Path) -> Path:
     return path
 
 
+_UUID = re.compile(r"[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}")
+
+
 def assert_nothing_of(secret: Path, message: str) -> None:
     """``message`` shows neither the secret's path, its folder, its text nor its positions."""
     assert str(secret) not in message
     assert str(secret.parent) not in message
     assert SECRET_TEXT.decode().strip() not in message
-    assert "4242" not in message  # the secret positions, printed
+    # the secret positions, printed; a random id (a dataset's UUID) may hold the digits too
+    assert "4242" not in _UUID.sub("", message)
 
 
 # ---- arrays ------------------------------------------------------------------------------------
