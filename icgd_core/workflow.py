@@ -34,7 +34,6 @@ from icgd_core.config import (
     LowFrequencySource,
     Mode,
     NoiseModel,
-    ProbeDuringAffine,
     ReconstructionConfig,
     Stage2Remainder,
 )
@@ -357,8 +356,7 @@ class _Run:
         update_probe = (
             cfg.engine.beta > 0
             and self.iteration >= cfg.engine.probe_update_start
-            and not (span.follows_affine_probe
-                     and self.stage2_probe.choice is ProbeDuringAffine.HOLD)
+            and not self.stage2_probe.holds(span, self.iteration)
         )
         result = epie_iteration(
             self.plan,
@@ -369,8 +367,7 @@ class _Run:
             position_step=cfg.positions if moves else None,
         )
         state = result.state
-        # Kept wherever positions move (stages 2 and 3): the degeneracy is with the scan's scale.
-        if update_probe and moves and self.stage2_probe.choice is ProbeDuringAffine.KEEP_DEFOCUS:
+        if update_probe and self.stage2_probe.keeps_defocus(span):
             state = dataclasses.replace(state, probe=keep_quadratic_phase(
                 self.state.probe, state.probe, float(state.pixel_size_A)))
         self.state = state

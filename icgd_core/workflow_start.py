@@ -27,7 +27,7 @@ from icgd_core.config import (
 from icgd_core.engine import UpsampleDecision, choose_upsample, initial_state
 from icgd_core.io import Dataset
 from icgd_core.physics import depth_of_field_A
-from icgd_core.workflow_stages import total_iterations
+from icgd_core.workflow_stages import PositionPolicy, StageSpan, total_iterations
 from icgd_core.workflow_types import ProgressReport, RunLog, Stage
 
 __all__ = [
@@ -62,24 +62,42 @@ class Stage2Probe(NamedTuple):
     """``refine``, ``hold`` or ``keep_defocus`` (``auto`` resolved)."""
     note: str | None
     """For the progress report at stage 2's start; none when the probe is simply refined."""
+    free_iterations: int = 0
+    """Under ``hold``: stage 2's first iterations, in which the probe is still refined
+    (``affine.probe_free_iterations``)."""
+
+    def holds(self, span: StageSpan, iteration: int) -> bool:
+        """Whether ``iteration`` (global) of ``span`` leaves the probe as it is: under ``hold``,
+        in stage 2 after its first ``free_iterations``."""
+        return (self.choice is ProbeDuringAffine.HOLD and span.follows_affine_probe
+                and iteration >= span.first + self.free_iterations)
+
+    def keeps_defocus(self, span: StageSpan) -> bool:
+        """Whether ``span`` takes each pass's change of the probe's defocus and astigmatism off
+        again: under ``keep_defocus``, wherever positions move (stages 2 and 3: the degeneracy
+        is with the scan's scale)."""
+        return (self.choice is ProbeDuringAffine.KEEP_DEFOCUS
+                and span.positions is not PositionPolicy.FIXED)
 
 
 def stage2_probe(config: ReconstructionConfig, noise_model: NoiseModel) -> Stage2Probe:
     """How ``icgd`` treats the probe while positions move (``affine.probe``), ``auto`` resolved.
 
-    ``auto`` holds it on counted data (``noise_model`` ``poisson``) when the defocus exceeds
-    the probe's depth of field ``λ / α²``, and refines it otherwise (see
-    :class:`~icgd_core.config.ProbeDuringAffine`). Outside ``icgd`` with the affine constraint
-    and a probe step, the probe is refined as everywhere.
+    ``auto`` holds the probe after stage 2's first ``affine.probe_free_iterations`` on counted
+    data (``noise_model`` ``poisson``) when the defocus exceeds the probe's depth of field
+    ``λ / α²``, and refines it otherwise (see :class:`~icgd_core.config.ProbeDuringAffine`).
+    Outside ``icgd`` with the affine constraint and a probe step, the probe is refined as
+    everywhere.
     """
     choice = config.affine.probe
+    free = config.affine.probe_free_iterations
     refine = Stage2Probe(ProbeDuringAffine.REFINE, None)
     if config.mode is not Mode.ICGD or not config.affine.enabled or config.engine.beta == 0:
         return refine
     if choice is ProbeDuringAffine.REFINE:
         return refine
     if choice is ProbeDuringAffine.HOLD:
-        return Stage2Probe(choice, "affine.probe = hold: the probe is held during stage 2")
+        return Stage2Probe(choice, f"affine.probe = hold: {_held_after(free)}", free)
     if choice is ProbeDuringAffine.KEEP_DEFOCUS:
         return Stage2Probe(choice, "affine.probe = keep_defocus: the probe is refined while "
                            "positions move with its defocus and astigmatism kept")
@@ -89,12 +107,20 @@ def stage2_probe(config: ReconstructionConfig, noise_model: NoiseModel) -> Stage
         if noise_model is not NoiseModel.POISSON or _defocus_over_depth(config) <= 1.0:
             return refine
         return Stage2Probe(ProbeDuringAffine.HOLD, (
-            f"affine.probe = auto: the probe is held during stage 2, because the data are "
-            f"counted and the defocus ({exp.defocus_A:g} Å) exceeds the probe's depth of field "
-            f"({depth_A:.0f} Å), where a change of the probe's defocus and a uniform scaling of "
-            "the scan look alike and shot noise drives both"
-        ))
+            f"affine.probe = auto: {_held_after(free)}, because the data are counted and the "
+            f"defocus ({exp.defocus_A:g} Å) exceeds the probe's depth of field ({depth_A:.0f} Å), "
+            "where a change of the probe's defocus and a uniform scaling of the scan look alike "
+            "and shot noise drives both"
+        ), free)
     raise ValueError(f"unknown affine.probe {choice!r}")
+
+
+def _held_after(free_iterations: int) -> str:
+    """The progress note's account of ``hold`` after ``free_iterations`` refined ones."""
+    if free_iterations == 0:
+        return "the probe is held during stage 2"
+    return (f"the probe is refined for stage 2's first {free_iterations} iterations, then held "
+            "to its end")
 
 
 def rms_A(update_A: np.ndarray) -> float:

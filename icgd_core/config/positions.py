@@ -151,42 +151,41 @@ class ProbeDuringAffine(StrEnum):
     """Whether ``icgd``'s stage 2 (the affine, line and LPF constraints) also refines the probe."""
 
     AUTO = "auto"
-    """``hold`` on counted data (the ``poisson`` noise model) when the probe is defocused
-    beyond its depth of field (``|defocus| > λ / α²``), else ``refine``. With a defocused probe
-    a change of its defocus and a uniform scaling of the scan (with the object) give nearly
-    the same patterns, and a probe refined while the affine constraint amplifies the shifts'
-    uniform part lets the scan's scale follow it. With the full step β that happens within 50
-    iterations at 1e5 e/Å² (16 × 16 simulated mixture, sharp columns, 200 Å, A 10 / B 60 / C 80
-    / final 10: affine part 0.12 Å nominal → 0.32 Å); the probe step that follows the counts
-    (``engine.probe_electrons``) stops that one, and on short schedules refining is then the
-    better choice (a Poisson sample of the shared 150 Å multislice file, grid of the detector,
-    A 10 / B 80 / C 110 / final 10, held → refined: 0.073 → 0.016 Å at 1e6 e/Å², 0.095 → 0.042
-    Å at 1e5). Through the paper's 1800 stage-2 iterations, though, the refined probe and the
-    scale drift together and then run away at 1e6 e/Å², where the step is not capped: scale
-    −0.25 % at iteration 100, −0.9 % at 800, −9 % at 1000, −20 % at the end, 0.82 Å RMS
-    (nominal 0.343 Å). Held, the scale waits at +3.1 % through stage 2 and stage 3 removes it:
-    0.016 Å at the end. So ``auto`` holds: it never ends far from the truth. (At 1e5 e/Å², where
-    the step is capped, refined ends at 0.043 Å with the paper schedule.) Noise-free data keep
-    the probe refined: on the shared 150 Å file refined ends at 0.0012 Å, held at 0.062 Å."""
+    """``hold`` (after stage 2's first ``affine.probe_free_iterations``) on counted data (the
+    ``poisson`` noise model) when the probe is defocused beyond its depth of field
+    (``|defocus| > λ / α²``), else ``refine``. With a defocused probe a change of its defocus
+    and a uniform scaling of the scan (with the object) give nearly the same patterns. Through
+    the paper's 1800 stage-2 iterations on counted data, a probe refined throughout and the
+    scan's scale drift together and then run away: on a Poisson sample of the shared 150 Å
+    multislice file at 1e6 e/Å² (grid of the detector, A 10) the scale went −0.25 % at
+    iteration 100, −0.9 % at 800, −9 % at 1000, −20 % at the end, 0.82 Å RMS (nominal
+    0.343 Å). Held from A, the probe keeps the scale that stage 1 left (+3.1 %) through stage
+    2, which stage 3 then has to mend (0.028 Å at the end; 0.073 Å with A 10 / B 80 / C 110 /
+    final 10, where stage 3 is too short for it). Refined for stage 2's first 100 iterations,
+    the probe lets the affine constraint take that scale out (within 30–40 iterations at 1e5
+    and 1e6 e/Å²), and held from there the scale stays put (−0.18 % from iteration 200 to B):
+    0.0164 Å at the end at 1e6 e/Å², 0.0427 Å at 1e5 (held from A: 0.047 Å; refined
+    throughout: 0.043 Å), and on the short schedule whatever refining gives (0.016 / 0.042
+    Å). Noise-free data keep the probe refined: on the shared 150 Å file refined ends at
+    0.0012 Å, held from A at 0.062 Å."""
     HOLD = "hold"
-    """The probe stays as it is in stage 2 and is refined again from stage 3 on."""
+    """The probe is refined for stage 2's first ``affine.probe_free_iterations``, then stays
+    as it is to stage 2's end, and is refined again from stage 3 on."""
     REFINE = "refine"
     """The probe is refined in stage 2 as in every other stage (the paper)."""
     KEEP_DEFOCUS = "keep_defocus"
     """The probe is refined wherever positions move (stages 2 and 3), but what each pass
     changes of its defocus and two-fold astigmatism (the quadratic phase of its spectrum,
     which mimics a scaling or shear of the scan) is taken off again
-    (:func:`icgd_core.engine.keep_quadratic_phase`). It removes the runaway of ``refine``: on
-    a Poisson sample of the shared 150 Å file at 1e6 e/Å² (A 10 / B 1100 / C 1150 / final 10)
-    the refined probe's scale went −0.2 % at iteration 100, −1 % at 800, −11 % at 1000, 0.51 Å
-    RMS at the end; kept in stage 2 (that run's 50 stage-3 iterations refined it freely),
-    +1.5 %, +0.3 %, +0.2 %, 0.015 Å. Against ``hold`` on that sample (A 10 in both): the paper's
-    schedule 0.020 against 0.028 Å at 1e6 e/Å² but 0.070 against 0.047 Å at 1e5, where the
-    kept defocus holds the scale at +1.3 % to the end while the held run's free probe of
-    stage 3 takes +3.2 % to +0.1 %; A 10 / B 80 / C 110 / final 10, 0.061 against 0.073 Å at
-    1e6 e/Å² and 0.096 against 0.095 Å at 1e5. Kept in stage 2 only, the
-    short schedule ended at 0.034 / 0.072 Å but the paper's at 0.031 Å, the free probe of
-    stage 3 letting the scale drift again (−0.07 % at B, −0.67 % at C)."""
+    (:func:`icgd_core.engine.keep_quadratic_phase`). On a Poisson sample of the shared 150 Å
+    file at 1e6 e/Å² (A 10) it brought the scale from stage 1's +3.1 % down slowly (+1.5 % at
+    iteration 100, +0.2 % at 1000) without the runaway of ``refine``: 0.020 Å with the paper's
+    schedule. But the quadratic phase is not what drives that runaway: refined freely for
+    stage 2's first 100 iterations and then kept, the probe let the scale run away as a
+    refined one does (−0.7 % at iteration 800, −6.9 % at 1200, 0.62 Å at the end). At 1e5
+    e/Å² it holds the scale at +1.3 % to the end (0.070 Å), and on the short schedule A 10 /
+    B 80 / C 110 / final 10 it ends at 0.061 / 0.096 Å (1e6 / 1e5 e/Å²); ``auto`` does
+    better on all four."""
 
 
 class AffineConfig(_Strict):
@@ -197,12 +196,17 @@ class AffineConfig(_Strict):
     weight: Annotated[float, Field(gt=0, le=50)] = 4.0
     """W_A: weight of the fitted affine component; (0, 50]."""
     probe: ProbeDuringAffine = ProbeDuringAffine.AUTO
-    """Whether ``icgd``'s stage 2 refines the probe: ``auto`` holds it on counted data when the
-    defocus exceeds the probe's depth of field λ/α² (there a defocus change and a scan scaling
-    look alike, and over a long stage 2 the affine constraint follows the probe's drift; see
-    :attr:`ProbeDuringAffine.AUTO` for the measurements), else refines it; ``hold``; ``refine``
-    (the paper; better on counted defocused data with a stage 2 of under a hundred
-    iterations)."""
+    """Whether ``icgd``'s stage 2 refines the probe: ``auto`` holds it after
+    :attr:`probe_free_iterations` on counted data when the defocus exceeds the probe's depth
+    of field λ/α² (there a defocus change and a scan scaling look alike, and over a long stage
+    2 the scale follows the probe's drift; see :attr:`ProbeDuringAffine.AUTO` for the
+    measurements), else refines it; ``hold``; ``refine`` (the paper); ``keep_defocus``."""
+    probe_free_iterations: Annotated[int, Field(ge=0, le=10**6)] = 100
+    """Under ``hold`` (and ``auto`` where it holds): stage 2's first iterations, in which the
+    probe is still refined; [0, 10⁶]. Long enough for the affine constraint to take out the
+    scale that stage 1 leaves, which needs the probe to follow (30–40 iterations on the
+    shared 150 Å file with Poisson noise at 1e5 and 1e6 e/Å²), and short of the hundreds over
+    which a refined probe and the scale drift together; 0 holds the probe from A."""
 
 
 class LineConfig(_Strict):

@@ -1,20 +1,25 @@
-"""A defocused probe is held while stage 2's affine constraint runs (``affine.probe = auto``).
+"""A defocused probe is held in stage 2 once the affine constraint has taken out the scale
+that stage 1 left (``affine.probe = auto``: refined for ``affine.probe_free_iterations``, then
+held).
 
 With a defocused probe, a change of its defocus and a uniform scaling of the scan (with the
 object) give nearly the same patterns. If stage 2 refines the probe while the affine
 constraint amplifies the uniform part of every GD step (W_A = 4), the scan's scale follows the
-probe's drift. Ground truth from the simulator's mixture (16 × 16 raster at 0.3 Å, sharp
-columns σ 0.15 Å on a 2× exit-wave grid, 200 Å defocus, 1e5 e/Å² = 9000 electrons per
-position, seed 7; A 10 / B 60 / C 80 / final 10; calibration off). Measured: the nominal
-raster's error is 0.262 Å RMS, of which the affine part is 0.122 Å; refining the probe in
-stage 2 with the full step (β = 0.2) grew the affine part to 0.31 Å (worse than doing
-nothing); with the step capped by the counts (``engine.probe_electrons``, 0.050 here) refining
-it ends at 0.026 Å, refining it with its defocus and astigmatism kept at 0.026 Å and holding it
-at 0.045 Å (on this short stage 2; over the paper's long one the refined probe's scale runs
-away, see :class:`~icgd_core.config.ProbeDuringAffine`).
+probe's drift; held from A, the probe pins the scale where stage 1 left it. Ground truth from
+the simulator's mixture (16 × 16 raster at 0.3 Å, sharp columns σ 0.15 Å on a 2× exit-wave
+grid, 200 Å defocus, 1e5 e/Å² = 9000 electrons per position, seed 7; A 10 / B 60 / C 80 /
+final 10; calibration off). Measured: the nominal raster's error is 0.262 Å RMS, of which the
+affine part is 0.122 Å; refining the probe in stage 2 with the full step (β = 0.2) grew the
+affine part to 0.31 Å (worse than doing nothing); with the step capped by the counts
+(``engine.probe_electrons``, 0.050 here) the affine part ends at 0.050 Å held from A (scale
+−2.1 %), 0.027 Å held after 20 free iterations (−0.55 %) and 0.023 Å refined throughout, which
+is what ``auto`` does on a stage 2 shorter than its 100 free iterations (−0.03 %); kept
+defocus 0.026 Å. Over the paper's long stage 2 a probe refined throughout lets the scale run
+away (see :class:`~icgd_core.config.ProbeDuringAffine`), which the hold after the free
+iterations stops.
 
-The assertions are the issue's "never worse", for the whole error and for its affine part: the
-class the constraint pools must end closer to the truth than the nominal raster.
+The accuracy assertions are the issue's "never worse", for the whole error and for its affine
+part: the class the constraint pools must end closer to the truth than the nominal raster.
 """
 
 from __future__ import annotations
@@ -26,7 +31,9 @@ from icgd_core.config import NoiseModel, ProbeDuringAffine, ReconstructionConfig
 from icgd_core.simulate import CrystalParams, ErrorCase, SimulationParams, simulate
 from icgd_core.simulate.writer import dataset_from_simulation
 from icgd_core.workflow import reconstruct
-from icgd_core.workflow_start import stage2_probe
+from icgd_core.workflow_stages import stage_table
+from icgd_core.workflow_start import Stage2Probe, stage2_probe
+from icgd_core.workflow_types import Stage
 
 SCHEDULE = {"A": 10, "B": 60, "C": 80, "final": 10}
 
@@ -57,10 +64,12 @@ def _held(config: ReconstructionConfig, noise_model: NoiseModel) -> bool:
     return stage2_probe(config, noise_model).choice is ProbeDuringAffine.HOLD
 
 
-def _run(sim, dataset, probe: ProbeDuringAffine, **engine):
+def _run(sim, dataset, probe: ProbeDuringAffine, free_iterations: int | None = None, **engine):
     base = sim.to_config().model_dump(mode="json")
     base.update(schedule=SCHEDULE, calibration={"enabled": False}, mode="icgd")
     base["affine"]["probe"] = probe.value
+    if free_iterations is not None:
+        base["affine"]["probe_free_iterations"] = free_iterations
     base["engine"].update(engine)
     messages: list[str] = []
     config = ReconstructionConfig.model_validate(base)
@@ -70,26 +79,30 @@ def _run(sim, dataset, probe: ProbeDuringAffine, **engine):
 
 
 @pytest.mark.slow
-def test_a_defocused_probe_is_held_and_the_scan_scale_stays_put(defocused):
+def test_a_defocused_probe_follows_the_scale_correction_and_the_scale_stays_put(defocused):
     sim, dataset = defocused
     true, nominal = dataset.positions_true_A, dataset.positions_nominal_A
     start = _rms_A(nominal - true)
     start_affine = _affine_part_A(nominal - true, nominal)
 
-    config, held, messages = _run(sim, dataset, ProbeDuringAffine.AUTO)
+    config, auto, messages = _run(sim, dataset, ProbeDuringAffine.AUTO)
     assert _held(config, NoiseModel.POISSON)
-    assert any("held during stage 2" in m for m in messages), messages
-    assert _rms_A(held.positions_final_A - true) < start
-    assert _affine_part_A(held.positions_final_A - true, nominal) < start_affine
+    assert any("refined for stage 2's first 100 iterations, then held" in m
+               for m in messages), messages
+    assert _rms_A(auto.positions_final_A - true) < start
+    auto_affine = _affine_part_A(auto.positions_final_A - true, nominal)
+    assert auto_affine < start_affine
 
-    # The failure the hold prevents: refined in stage 2 with the full step β = 0.2 (the probe
-    # averaging the noise of about 9 patterns), the probe drags the scale along.
+    # Held from A, the probe pins the scale that stage 1 left (−2.1 %): the free iterations
+    # are what lets the affine constraint correct it (0.023 against 0.050 Å measured).
+    _, held_from_a, _ = _run(sim, dataset, ProbeDuringAffine.AUTO, free_iterations=0)
+    assert auto_affine < 0.6 * _affine_part_A(held_from_a.positions_final_A - true, nominal)
+
+    # The failure that the step capped by the counts prevents on a short stage 2: refined with
+    # the full step β = 0.2 (the probe averaging the noise of about 9 patterns), the probe
+    # drags the scale along.
     _, refined, _ = _run(sim, dataset, ProbeDuringAffine.REFINE, probe_electrons=None)
     assert _affine_part_A(refined.positions_final_A - true, nominal) > start_affine
-    # The probe step that follows the counts (0.050 here, engine.probe_electrons) prevents it
-    # on its own on this short stage 2 (0.026 Å of affine part, the hold 0.045 Å).
-    _, capped, _ = _run(sim, dataset, ProbeDuringAffine.REFINE)
-    assert _affine_part_A(capped.positions_final_A - true, nominal) < start_affine
 
 
 def test_auto_holds_only_a_defocused_probe_on_counted_data(defocused):
@@ -111,6 +124,41 @@ def test_auto_holds_only_a_defocused_probe_on_counted_data(defocused):
     base["mode"] = "gd"
     config = ReconstructionConfig.model_validate(base)
     assert not _held(config, NoiseModel.POISSON)
+
+
+def test_the_hold_starts_after_the_free_iterations_and_ends_with_stage_2(defocused):
+    """``Stage2Probe.holds``: stage 2's first ``free_iterations`` refine the probe, the rest of
+    stage 2 holds it, and no other stage does; only ``hold`` holds."""
+    base = defocused[0].to_config().model_dump(mode="json")
+    base.update(schedule=SCHEDULE, mode="icgd")
+    spans = {span.stage: span for span in stage_table(ReconstructionConfig.model_validate(base))}
+    held = Stage2Probe(ProbeDuringAffine.HOLD, None, free_iterations=20)
+    stage2 = spans[Stage.STAGE2]
+    assert [held.holds(stage2, i) for i in (10, 29, 30, 59)] == [False, False, True, True]
+    for stage, iteration in ((Stage.STAGE1, 5), (Stage.STAGE3, 70), (Stage.STAGE4, 85)):
+        assert not held.holds(spans[stage], iteration), stage
+    assert Stage2Probe(ProbeDuringAffine.HOLD, None).holds(stage2, 10)
+    for other in (ProbeDuringAffine.REFINE, ProbeDuringAffine.KEEP_DEFOCUS):
+        assert not Stage2Probe(other, None, free_iterations=20).holds(stage2, 40), other
+
+
+def test_the_workflow_refines_the_probe_in_the_free_iterations_and_holds_it_after(defocused):
+    """Stage 2 of A 10 / B 20, 30, 40 with 10 free iterations: the probe at B 20 differs from
+    the probe at A (refined), and at B 30 and 40 it is the probe at B 20 to the bit (held)."""
+    sim, dataset = defocused
+
+    def probe_after(b: int) -> np.ndarray:
+        base = sim.to_config().model_dump(mode="json")
+        base.update(schedule={"A": 10, "B": b, "C": b, "final": 0},
+                    calibration={"enabled": False}, mode="icgd")
+        base["affine"].update(probe="auto", probe_free_iterations=10)
+        base["hpf"]["enabled"] = False
+        return reconstruct(dataset, ReconstructionConfig.model_validate(base)).probe
+
+    at_a, at_20, at_30, at_40 = (probe_after(b) for b in (10, 20, 30, 40))
+    assert not np.array_equal(at_a, at_20)
+    assert np.array_equal(at_20, at_30)
+    assert np.array_equal(at_20, at_40)
 
 
 def _quadratic_change(before: np.ndarray, after: np.ndarray, pixel_size_A: float) -> float:

@@ -3,7 +3,8 @@
 Eight tiny runs of :func:`icgd_core.workflow.reconstruct` (MIXTURE errors, 8×8 scan, 32-px
 detector, seed 3; schedule A 2 / B 6 / C 9 / final 2, so every stage runs; calibration on): iCGD
 noise-free and at 1e5 e/Å² (the jitter shrinkage at C), each also stopped inside stage 3 and
-resumed from a checkpoint saved to disk; iCGD with the probe held in stage 2, stage-2 low
+resumed from a checkpoint saved to disk; iCGD with the probe held after stage 2's first two
+iterations, stage-2 low
 frequencies and the stage-2 remainder discarded; modes ``gd`` and ``none``; iCGD without HPF
 (stage 3 skipped). Every result array is hashed (sha256 of its bytes, first 16 hex digits; the
 error and update curves as float64).
@@ -14,7 +15,9 @@ differently, changed them, and so did the fused window loops (Numba) that replac
 calls, which sum in another order; the one FFT module (``scipy.fft`` for the Bragg search, where
 ``numpy.fft`` was) changed only ``k_cut``, by one unit in its last place; the jitter prior fitted
 by vectorised Newton steps instead of scalar searches (the same ``s²`` and ``κ`` to 1e-9
-relative) changed the two runs at 1e5 e/Å² in their last digits. A deliberate
+relative) changed the two runs at 1e5 e/Å² in their last digits; the held run, which held the
+probe from A, refines it for stage 2's first two iterations since ``affine.probe_free_iterations``
+came in (its digests were replaced then). A deliberate
 numerical change (engine, constraints, workflow) alters them: rerun ``python
 tests/core/test_workflow_identity.py`` (it prints the table), replace ``_EXPECTED`` in the same
 commit, and say in its message why they changed.
@@ -46,7 +49,7 @@ _RUNS: dict[str, tuple[float | None, dict[str, Any], bool]] = {
     "icgd_dose": (1e5, {}, False),
     "icgd_dose_resumed_stage3": (1e5, {}, True),
     "icgd_hold_stage2low": (None, {
-        "affine": {"probe": "hold"},
+        "affine": {"probe": "hold", "probe_free_iterations": 2},
         "hpf": {"low_frequencies": "stage2"},
         "positions": {"stage2_remainder": "discard"},
     }, False),
@@ -134,23 +137,23 @@ _EXPECTED = {
         "update_rms": "3e6f0b32d786b927",
     },
     "icgd_hold_stage2low": {
-        "error": "49bf5a8207100110",
+        "error": "e9eb79312fec34e5",
         "history/stage1": "ed6d51484808e742",
-        "history/stage2": "a8c81a3fffd933b5",
-        "history/stage3": "7c79497677ce846b",
-        "history/stage4": "81d3014eda27df59",
-        "k_cut": "6ba961775b257fdd",
-        "object": "6a934e8cee62fb85",
+        "history/stage2": "257624737be39257",
+        "history/stage3": "4f17d2415c9ce445",
+        "history/stage4": "858404227b9dbaf6",
+        "k_cut": "355b3a28c91b8739",
+        "object": "82a4f6c24ab5241f",
         "object_origin": "cff8f3a2d6d0b04a",
         "positions/calibrated": "ed6d51484808e742",
-        "positions/final": "81d3014eda27df59",
-        "probe": "d715dc72039cda46",
-        "shifts/affine": "72b4f871bad2d0f0",
-        "shifts/hpf": "74cdf67a01996efa",
-        "shifts/line": "60dfdb16e56bd324",
-        "shifts/lpf": "d4b33f2fa4c81399",
+        "positions/final": "858404227b9dbaf6",
+        "probe": "9025908228861951",
+        "shifts/affine": "b32250da612b492a",
+        "shifts/hpf": "fb22451e3528d66d",
+        "shifts/line": "fd144754c30b8003",
+        "shifts/lpf": "6417258001c1c64e",
         "shifts/unconstrained": "5f70bf18a0860070",
-        "update_rms": "99cda73d9fdbad57",
+        "update_rms": "c1bcf91b6e1bf745",
     },
     "gd": {
         "error": "04b97cb6411f9dab",
