@@ -91,13 +91,14 @@ def stage2_probe(config: ReconstructionConfig, noise_model: NoiseModel) -> Stage
     """
     choice = config.affine.probe
     free = config.affine.probe_free_iterations
+    held = _held_after(free, config.schedule.B - config.schedule.A)
     refine = Stage2Probe(ProbeDuringAffine.REFINE, None)
     if config.mode is not Mode.ICGD or not config.affine.enabled or config.engine.beta == 0:
         return refine
     if choice is ProbeDuringAffine.REFINE:
         return refine
     if choice is ProbeDuringAffine.HOLD:
-        return Stage2Probe(choice, f"affine.probe = hold: {_held_after(free)}", free)
+        return Stage2Probe(choice, f"affine.probe = hold: {held}", free)
     if choice is ProbeDuringAffine.KEEP_DEFOCUS:
         return Stage2Probe(choice, "affine.probe = keep_defocus: the probe is refined while "
                            "positions move with its defocus and astigmatism kept")
@@ -107,7 +108,7 @@ def stage2_probe(config: ReconstructionConfig, noise_model: NoiseModel) -> Stage
         if noise_model is not NoiseModel.POISSON or _defocus_over_depth(config) <= 1.0:
             return refine
         return Stage2Probe(ProbeDuringAffine.HOLD, (
-            f"affine.probe = auto: {_held_after(free)}, because the data are counted and the "
+            f"affine.probe = auto: {held}, because the data are counted and the "
             f"defocus ({exp.defocus_A:g} Å) exceeds the probe's depth of field ({depth_A:.0f} Å), "
             "where a change of the probe's defocus and a uniform scaling of the scan look alike "
             "and shot noise drives both"
@@ -115,10 +116,15 @@ def stage2_probe(config: ReconstructionConfig, noise_model: NoiseModel) -> Stage
     raise ValueError(f"unknown affine.probe {choice!r}")
 
 
-def _held_after(free_iterations: int) -> str:
-    """The progress note's account of ``hold`` after ``free_iterations`` refined ones."""
+def _held_after(free_iterations: int, stage2_iterations: int) -> str:
+    """The progress note's account of ``hold`` after ``free_iterations`` refined ones, in a
+    stage 2 of ``stage2_iterations`` (planned)."""
     if free_iterations == 0:
         return "the probe is held during stage 2"
+    if free_iterations >= stage2_iterations:
+        return (f"the probe is refined throughout this stage 2 of {stage2_iterations} "
+                f"iterations (it is held only after affine.probe_free_iterations = "
+                f"{free_iterations})")
     return (f"the probe is refined for stage 2's first {free_iterations} iterations, then held "
             "to its end")
 

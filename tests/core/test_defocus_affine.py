@@ -87,8 +87,7 @@ def test_a_defocused_probe_follows_the_scale_correction_and_the_scale_stays_put(
 
     config, auto, messages = _run(sim, dataset, ProbeDuringAffine.AUTO)
     assert _held(config, NoiseModel.POISSON)
-    assert any("refined for stage 2's first 100 iterations, then held" in m
-               for m in messages), messages
+    assert any("refined throughout this stage 2 of 50 iterations" in m for m in messages), messages
     assert _rms_A(auto.positions_final_A - true) < start
     auto_affine = _affine_part_A(auto.positions_final_A - true, nominal)
     assert auto_affine < start_affine
@@ -140,6 +139,15 @@ def test_the_hold_starts_after_the_free_iterations_and_ends_with_stage_2(defocus
     assert Stage2Probe(ProbeDuringAffine.HOLD, None).holds(stage2, 10)
     for other in (ProbeDuringAffine.REFINE, ProbeDuringAffine.KEEP_DEFOCUS):
         assert not Stage2Probe(other, None, free_iterations=20).holds(stage2, 40), other
+    # The progress note says what this schedule's stage 2 (50 iterations) will do.
+    for free, says in ((20, "refined for stage 2's first 20 iterations, then held to its end"),
+                       (50, "refined throughout this stage 2 of 50 iterations"),
+                       (0, "the probe is held during stage 2")):
+        base["affine"]["probe_free_iterations"] = free
+        resolved = stage2_probe(ReconstructionConfig.model_validate(base), NoiseModel.POISSON)
+        assert (resolved.choice, resolved.free_iterations) == (ProbeDuringAffine.HOLD, free)
+        assert resolved.note is not None
+        assert says in resolved.note, resolved.note
 
 
 def test_the_workflow_refines_the_probe_in_the_free_iterations_and_holds_it_after(defocused):
