@@ -50,8 +50,9 @@ class PositionPolicy(StrEnum):
 @dataclass(frozen=True)
 class StageSpan:
     """One stage of a run: global iterations ``[first, end)`` and its rules.
-    ``follows_affine_probe``: the probe is treated here as ``affine.probe`` says (held, or
-    refined with its defocus kept)."""
+    ``follows_affine_probe``: ``icgd``'s stage 2, where ``affine.probe = hold`` may hold the
+    probe (after ``affine.probe_free_iterations``, counted from ``first``) and its progress
+    note is given; ``keep_defocus`` acts wherever positions move instead."""
 
     stage: Stage
     first: int

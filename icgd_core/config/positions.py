@@ -165,7 +165,7 @@ class ProbeDuringAffine(StrEnum):
     the probe lets the affine constraint take that scale out (within 30–40 iterations at 1e5
     and 1e6 e/Å²), and held from there the scale stays put (−0.18 % from iteration 200 to B):
     0.0164 Å at the end at 1e6 e/Å², 0.0427 Å at 1e5 (held from A: 0.047 Å; refined
-    throughout: 0.043 Å), and on the short schedule whatever refining gives (0.016 / 0.042
+    throughout: 0.043 Å), and on the short schedule whatever refining gives (0.015 / 0.042
     Å). Noise-free data keep the probe refined: on the shared 150 Å file refined ends at
     0.0012 Å, held from A at 0.062 Å."""
     HOLD = "hold"
