@@ -73,6 +73,7 @@ from icgd_core.workflow_start import (
     check_counts,
     decide_upsample,
     initial_checkpoint,
+    position_step,
     rms_A,
     stage2_probe,
     transpose_patterns,
@@ -116,6 +117,7 @@ class _Run:
         self.stage_b: StageBSnapshot | None = checkpoint.stage_b
         self.k_cut: float | None = checkpoint.k_cut_invA
         self.stage2_probe = stage2_probe(config, plan.noise_model)
+        self.position_step = position_step(config)
         self.table = stage_table(config, self.log.stage_ends)  # the boundaries reached so far
 
     @property
@@ -181,7 +183,7 @@ class _Run:
         probe = epie_iteration(
             self.plan, self.state, rng=np.random.default_rng((self.config.seed, 2)),
             update_object=False,
-            update_probe=False, position_step=self.config.positions,
+            update_probe=False, position_step=self.position_step,
         )
         last_pieces = self._pieces(self._stage_length(Stage.STAGE2) - 1)  # as stage 2 ended
         deviation = self._unclaimed_deviation(target_A, last_pieces)
@@ -364,7 +366,7 @@ class _Run:
             rng=self.rng,
             update_object=True,
             update_probe=update_probe,
-            position_step=cfg.positions if moves else None,
+            position_step=self.position_step if moves else None,
         )
         state = result.state
         if update_probe and self.stage2_probe.keeps_defocus(span):

@@ -20,8 +20,10 @@ from icgd_core.config import (
     Geometry,
     Mode,
     NoiseModel,
+    PositionsConfig,
     ProbeDuringAffine,
     ReconstructionConfig,
+    StepDenominator,
     check_geometry,
 )
 from icgd_core.engine import UpsampleDecision, choose_upsample, initial_state
@@ -36,6 +38,7 @@ __all__ = [
     "check_counts",
     "decide_upsample",
     "initial_checkpoint",
+    "position_step",
     "rms_A",
     "stage2_probe",
     "transpose_patterns",
@@ -114,6 +117,20 @@ def stage2_probe(config: ReconstructionConfig, noise_model: NoiseModel) -> Stage
             "and shot noise drives both"
         ), free)
     raise ValueError(f"unknown affine.probe {choice!r}")
+
+
+def position_step(config: ReconstructionConfig) -> PositionsConfig:
+    """The GD step the engine is given: ``positions`` with ``denominator = auto`` resolved by
+    mode (``measured`` in ``icgd``, ``window`` in ``gd``, :class:`StepDenominator`)."""
+    positions = config.positions
+    if positions.denominator is not StepDenominator.AUTO:
+        return positions
+    elif config.mode is Mode.GD:
+        return positions.model_copy(update={"denominator": StepDenominator.WINDOW})
+    elif config.mode in (Mode.ICGD, Mode.NONE):
+        return positions.model_copy(update={"denominator": StepDenominator.MEASURED})
+    else:
+        raise ConfigError(f"mode: unknown mode {config.mode!r}", field="mode")
 
 
 def _held_after(free_iterations: int, stage2_iterations: int) -> str:

@@ -33,6 +33,7 @@ from icgd_core.config.positions import (
     ProbeDuringAffine,
     ScheduleConfig,
     Stage2Remainder,
+    StepDenominator,
     Stopping,
 )
 from icgd_core.config.reconstruction import (
@@ -74,6 +75,7 @@ __all__ = [
     "ReconstructionConfig",
     "ScheduleConfig",
     "Stage2Remainder",
+    "StepDenominator",
     "Stopping",
     "UpdateMode",
     "Upsample",

@@ -17,6 +17,7 @@ __all__ = [
     "ProbeDuringAffine",
     "ScheduleConfig",
     "Stage2Remainder",
+    "StepDenominator",
     "Stopping",
 ]
 
@@ -47,6 +48,31 @@ class Stage2Remainder(StrEnum):
     0.038 Å)."""
 
 
+class StepDenominator(StrEnum):
+    """Which frequencies of the model window EQ5's denominator ``Σ|g|²`` counts.
+
+    With ``engine.upsample > 1`` the window holds frequencies beyond the detector, where the
+    exit-wave correction ``χ`` is zero; the numerator sees only the measured frequencies, the
+    full denominator all of them, so the step falls short by the share of ``g``'s energy
+    beyond the detector (0.22 on the shared 1e6 e/Å² file at upsample 2). With upsample 1
+    both choices are the same step to the bit."""
+
+    AUTO = "auto"
+    """``measured`` in ``icgd``, ``window`` in ``gd``, which stays the paper's conventional GD
+    (EQ5 as written), the baseline the protocol is compared with."""
+    MEASURED = "measured"
+    """The measured frequencies only: the least-squares step of the data. Their share is
+    estimated each pass from 16 windows (:func:`icgd_core.engine.measured_fraction`). Measured
+    with the default config otherwise (A 10 / B 80 / C 110 / final 10, upsample 2 chosen):
+    shared in-focus 1e6 e/Å² file 0.0355 against 0.0442 Å (the affine part converges at upsample
+    1's pace: 0.017 against 0.030 Å); noise-free 0.0049 against 0.0046 Å, 0.008 against 0.012 Å
+    after 50 stage-2 iterations; noise-free 150 Å file 0.0011 against 0.0013 Å, 0.008 against
+    0.034 Å after 30. On the noise-free sharp-column tests (20×20, upsample 2) iCGD is unchanged
+    (shear 0.0027 Å) while plain GD gains most (0.011 → 0.0079 Å)."""
+    WINDOW = "window"
+    """Every frequency of the window (EQ5 as written)."""
+
+
 class PositionsConfig(_Strict):
     """The gradient-descent position update (EQ5)."""
 
@@ -54,6 +80,10 @@ class PositionsConfig(_Strict):
     """Step size of the GD position update; (0, 10]."""
     max_step_px: Annotated[float, Field(gt=0, le=10)] | None = 0.5
     """Clip each raw GD step to this many object pixels per axis; none = no clipping."""
+    denominator: StepDenominator = StepDenominator.AUTO
+    """Which frequencies EQ5's ``Σ|g|²`` counts with ``engine.upsample > 1``: ``measured`` (the
+    detector's: the least-squares step), ``window`` (all, EQ5 as written), ``auto`` (measured
+    in ``icgd``, window in ``gd``); see :class:`StepDenominator`."""
     stage2_remainder: Stage2Remainder = Stage2Remainder.APPLY
     """``apply``: the unclaimed (high-frequency) part of the GD shifts moves positions in stage 2
     too; ``posterior``: on counted data toward its posterior mean (for a long stage 2 at low

@@ -9,7 +9,7 @@ from ._simultaneous import REGULARISATION
 from .arrays import GPU_EXTRA, ArrayModule, array_module, gpu_unavailable_reason
 from .batches import make_batches, windows_disjoint
 from .epie import EpiePlan, IterationResult, epie_iteration
-from .gradient import gd_step, gradient_terms
+from .gradient import gd_step, gradient_terms, measured_fraction
 from .grid import HALO_PX, ObjectGrid, Windows, check_inside, object_grid, windows
 from .metrics import fourier_error, phase_correlation, remove_plane, scan_mask
 from .probe_phase import keep_quadratic_phase
@@ -41,6 +41,7 @@ __all__ = [
     "initial_state",
     "keep_quadratic_phase",
     "make_batches",
+    "measured_fraction",
     "object_grid",
     "phase_correlation",
     "remove_plane",

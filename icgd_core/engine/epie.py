@@ -46,6 +46,7 @@ from icgd_core.config import (
     NoiseModel,
     PositionsConfig,
     Precision,
+    StepDenominator,
     UpdateMode,
     Upsample,
 )
@@ -56,7 +57,7 @@ from ._simultaneous import SimultaneousPass, simultaneous_batches
 from ._workspace import Workspace
 from .arrays import ArrayModule, array_module
 from .batches import make_batches, windows_disjoint
-from .gradient import gd_step
+from .gradient import gd_step, measured_fraction
 from .grid import HALO_PX, check_inside, windows
 from .noise import POISSON_FLOOR_FRACTION
 from .state import EngineState
@@ -337,6 +338,20 @@ def _check_batches(batches: Sequence[np.ndarray], starts: np.ndarray, separation
     return tuple(np.asarray(b, dtype=np.int64).ravel() for b in batches)
 
 
+def _denominator_share(denominator: StepDenominator, state: EngineState, win,
+                       measured_index: np.ndarray) -> np.ndarray:
+    """The factor ``(2,)`` on EQ5's ``Σ|g|²`` for ``positions.denominator``; ``auto`` (which
+    the workflow resolves by mode) is ``measured`` here."""
+    if denominator is StepDenominator.WINDOW:
+        return np.ones(2)
+    elif denominator in (StepDenominator.MEASURED, StepDenominator.AUTO):
+        return measured_fraction(state.object, state.probe, win.starts, win.fractions,
+                                 measured_index)
+    else:
+        raise ConfigError(f"positions.denominator: unknown choice {denominator!r}",
+                          field="positions.denominator")
+
+
 def epie_iteration(
     plan: EpiePlan,
     state: EngineState,
@@ -397,6 +412,8 @@ def epie_iteration(
     )
     shifts = None
     if position_step is not None and num is not None and den is not None:  # both with GD
+        den = den * _denominator_share(position_step.denominator, state, win,
+                                       plan.measured_index)
         shifts = gd_step(num, den, position_step) * state.pixel_size_A
     return IterationResult(
         state=new_state, error=residual_sum / plan.total_intensity, shifts_A=shifts,

@@ -17,6 +17,7 @@ from icgd_core.config import (
     PositionsConfig,
     Precision,
     ReconstructionConfig,
+    StepDenominator,
     check_geometry,
 )
 from icgd_core.engine import (
@@ -154,6 +155,30 @@ def _reference_position(obj, probe, start, fraction, amplitude, measured):
         num[axis] = np.sum(np.conj(g) * chi).real
         den[axis] = np.sum(np.abs(g) ** 2)
     return patch, shifted, chi, residual, num, den
+
+
+def _reference_measured_share(state: EngineState, detector_px: int) -> np.ndarray:
+    """The share (2,) (y, x) of EQ5's ``Σ|g|²`` over every position that lies in the detector's
+    ``detector_px²`` frequencies of the window, from ``state``: the denominator of the
+    least-squares step over the measured frequencies is this share of ``Σ|g|²`` (1 when the
+    window is the detector's)."""
+    obj = state.object.astype(np.complex128)
+    k = state.probe.shape[0]
+    _, measured = _embed(np.zeros((1, detector_px, detector_px)), k)
+    c = (state.positions_A - state.object_origin_A) / state.pixel_size_A
+    starts = np.floor(c).astype(int) - k // 2
+    band, total = np.zeros(2), np.zeros(2)
+    for (y, x), fraction in zip(starts, c - np.floor(c), strict=True):
+        shifted = fourier_shift(state.probe.astype(np.complex128), tuple(fraction))
+        halo = obj[y - 1 : y + k + 1, x - 1 : x + k + 1]
+        for axis, derivative in enumerate(
+            (halo[2:, 1:-1] - halo[:-2, 1:-1], halo[1:-1, 2:] - halo[1:-1, :-2])
+        ):
+            power = np.abs(np.fft.fft2(shifted * derivative)) ** 2
+            band[axis] += power[measured].sum()
+            total[axis] += power.sum()
+    share: np.ndarray = band / total
+    return share
 
 
 def _embed(amplitudes: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -315,6 +340,8 @@ def _check_pass_against_the_reference(patterns, state, plan, batched: bool, *, s
     assert np.max(np.abs(result.state.object - obj)) < 1e-4 * object_change
     assert np.max(np.abs(result.state.probe - probe)) < 1e-4 * probe_change
     assert result.error == pytest.approx(error, rel=1e-5)
+    # EQ5 as least squares over the measured frequencies (module docstring of gradient.py).
+    den = den * _reference_measured_share(state, plan.detector_px)
     expected = gd_step(num, den, PositionsConfig(max_step_px=None)) * state.pixel_size_A
     np.testing.assert_allclose(result.shifts_A, expected, rtol=1e-3,
                                atol=1e-4 * np.abs(expected).max())
@@ -609,9 +636,11 @@ def test_upsampled_model_reproduces_band_limited_data(upsample):
     assert error(moved) > 1e-4  # the check can fail
 
 
-def _upsampled_sparse_problem():
+def _upsampled_sparse_problem(width: float = 0.04):
     """The sparse problem's detector data, and a start state on a twice finer grid whose
-    windows (2 K pixels) still fall into many-position batches."""
+    windows (2 K pixels) still fall into many-position batches; its object's phase is smooth
+    over ``width`` cycles per fine pixel (the larger, the more of ``g`` lies beyond the
+    detector)."""
     patterns, coarse, _ = _sparse_problem(step_px=40.0, n_side=4)
     k, pixel = 2 * K_SMALL, PIXEL_A / 2
     pixel_invA = 1.0 / (K_SMALL * PIXEL_A)
@@ -619,7 +648,7 @@ def _upsampled_sparse_problem():
     grid = object_grid(coarse.positions_A, pixel, k, margin_px=3)
     rng = np.random.default_rng(8)
     phase = np.fft.ifft2(np.fft.fft2(rng.normal(size=grid.shape)) * np.exp(-0.5 * (np.hypot(
-        *np.meshgrid(*(np.fft.fftfreq(n) for n in grid.shape), indexing="ij")) / 0.04) ** 2)).real
+        *np.meshgrid(*(np.fft.fftfreq(n) for n in grid.shape), indexing="ij")) / width) ** 2)).real
     obj = np.exp(0.4j * phase / phase.std()).astype(np.complex64)
     probe = make_probe(k, 80e3, semiangle, pixel_invA, Aberrations(C10_A=-40.0),
                        total_intensity=1.0)
@@ -632,6 +661,39 @@ def test_upsampled_pass_matches_the_reference(batched):
     plan = EpiePlan(patterns, EngineConfig(upsample=2),
                     geometry=_geometry(_small_experiment(), K_SMALL, 2))
     _check_pass_against_the_reference(patterns, state, plan, batched, seed=3)
+
+
+def test_upsampled_gd_step_is_least_squares_over_the_measured_frequencies():
+    # A sharp object: much of g's energy lies beyond the detector, where χ is zero. EQ5's
+    # denominator counts the measured part only (else the step is that share too short).
+    patterns, state = _upsampled_sparse_problem(width=0.3)
+    plan = EpiePlan(patterns, EngineConfig(upsample=2),
+                    geometry=_geometry(_small_experiment(), K_SMALL, 2))
+    share = _reference_measured_share(state, K_SMALL)
+    assert np.all(share < 0.8), share  # the check can fail
+    _check_pass_against_the_reference(patterns, state, plan, batched=True, seed=3)
+    _check_pass_against_the_reference(patterns, state, plan, batched=False, seed=3)
+
+
+def test_window_denominator_is_eq5_as_written(sparse):
+    patterns, state = _upsampled_sparse_problem(width=0.3)
+    plan = EpiePlan(patterns, EngineConfig(upsample=2),
+                    geometry=_geometry(_small_experiment(), K_SMALL, 2))
+
+    def shifts(problem_plan, start, denominator):
+        step = PositionsConfig(max_step_px=None, denominator=denominator)
+        return epie_iteration(problem_plan, start, rng=np.random.default_rng(3),
+                              update_object=False, update_probe=False,
+                              position_step=step).shifts_A
+
+    share = _reference_measured_share(state, K_SMALL)
+    window = shifts(plan, state, StepDenominator.WINDOW)
+    np.testing.assert_allclose(window, shifts(plan, state, StepDenominator.MEASURED) * share,
+                               rtol=1e-6)
+    # On the detector's own window the two are one step, to the bit.
+    patterns, start, _, coarse = sparse
+    np.testing.assert_array_equal(shifts(coarse, start, StepDenominator.WINDOW),
+                                  shifts(coarse, start, StepDenominator.MEASURED))
 
 
 def test_upsampled_initial_state_and_geometry():

@@ -14,6 +14,7 @@ from test_engine import (
     K_SMALL,
     _embed,
     _geometry,
+    _reference_measured_share,
     _reference_position,
     _small_experiment,
     _sparse_problem,
@@ -113,6 +114,7 @@ def _check_against_the_reference(patterns, state, plan, batches):
     assert np.max(np.abs(result.state.object - obj)) < 1e-4 * object_change
     assert np.max(np.abs(result.state.probe - probe)) < 1e-4 * probe_change
     assert result.error == pytest.approx(error, rel=1e-5)
+    den = den * _reference_measured_share(state, plan.detector_px)  # EQ5 over the measured
     expected = gd_step(num, den, PositionsConfig(max_step_px=None)) * state.pixel_size_A
     np.testing.assert_allclose(result.shifts_A, expected, rtol=1e-3,
                                atol=1e-4 * np.abs(expected).max())

@@ -8,9 +8,10 @@ Fourier-shifted probe differs from it only by discretisation (~1e-5 of the error
 import numpy as np
 import pytest
 
-from icgd_core.config import EngineConfig, PositionsConfig
+from icgd_core.config import EngineConfig, Mode, PositionsConfig, StepDenominator
 from icgd_core.engine import EngineState, EpiePlan, epie_iteration, gd_step, gradient_terms
 from icgd_core.physics import fourier_shift
+from icgd_core.workflow_start import position_step
 
 GD_ITERATIONS = 30
 TOLERANCE_PX = 0.02
@@ -185,3 +186,18 @@ def test_step_sign_on_a_single_feature():
             if error_px[axis] != 0:
                 assert np.sign(d[axis]) == -np.sign(error_px[axis])
                 assert abs(d[axis]) <= abs(error_px[axis]) * 1.05
+
+
+@pytest.mark.parametrize(("mode", "resolved"), [
+    ("icgd", StepDenominator.MEASURED),
+    ("gd", StepDenominator.WINDOW),
+    ("none", StepDenominator.MEASURED),
+])
+def test_auto_denominator_follows_the_mode(sim_none_16, mode, resolved):
+    config = sim_none_16.to_config().model_copy(update={"mode": Mode(mode)})
+    assert config.positions.denominator is StepDenominator.AUTO
+    assert position_step(config).denominator is resolved
+    # A choice made in the config is kept whatever the mode.
+    chosen = config.model_copy(update={"positions": PositionsConfig(
+        denominator=StepDenominator.MEASURED if mode == "gd" else StepDenominator.WINDOW)})
+    assert position_step(chosen) == chosen.positions

@@ -225,9 +225,13 @@ def test_auto_keeps_the_detector_grid_on_dose_limited_data(make_simulation):
 
 def test_auto_keeps_the_detector_grid_on_counted_data_out_of_focus(make_simulation):
     """200 Å defocus (4.3 depths of field λ/α² at 80 keV, 30 mrad), 1e6 e/Å²: enough scattering
-    beyond the edge for the Rose criterion, but the finer grid ends farther from the truth by
-    more than the Cramér–Rao spread of the positions (measured: 0.043 Å at 1, 0.098 Å at 2, the
-    bound 0.026 Å)."""
+    beyond the edge for the Rose criterion, but the finer grid ends farther from the truth
+    (measured: 0.042 Å at 1, 0.054 Å at 2; seeds 7 and 1: 0.040 / 0.056 and 0.040 / 0.048 Å;
+    at A 10 / B 60 / C 80 / final 10, 0.040–0.042 against 0.054–0.062 Å over the three). With
+    EQ5's denominator over the whole window (``positions.denominator = window``) the finer
+    grid's step fell short by the share of ``g`` beyond the detector and it ended at 0.098 Å,
+    more than the Cramér–Rao spread of the positions (0.026 Å) behind; with the least-squares
+    step it is behind by less than that spread, but on every seed and schedule measured."""
     sim = make_simulation(ErrorCase.MIXTURE, scan_shape=(16, 16), detector_px=64, dose=1e6,
                           oversample=2, column_sigma_A=0.15, seed=4, defocus_A=200.0)
     reports = []
@@ -237,4 +241,4 @@ def test_auto_keeps_the_detector_grid_on_counted_data_out_of_focus(make_simulati
     assert auto.upsample["ratio"] >= UPSAMPLE_AUTO_THRESHOLD
     assert any("depth of field" in r.message for r in reports if r.message)
     finer = _run(sim, UPSAMPLE_AUTO_MAX)
-    assert _rms(auto, sim) + _crb_rms_A(sim) < _rms(finer, sim)
+    assert _rms(auto, sim) < _rms(finer, sim)
