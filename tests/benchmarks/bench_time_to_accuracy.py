@@ -65,9 +65,12 @@ SHARED_ROWS = (
 ROWS = (*(name for name, _, _ in SHARED_ROWS), "synthetic")
 
 # Measured on noise_free, schedule 10/150/200/10, iterations to 0.01 / 0.005 Å (stay below):
-# default (alpha_pos 1) 65 / 106; alpha_pos 2: 42 / 78; alpha_pos 3: 46 / never (ends at
-# 0.0064 Å); alpha_pos 4: never (stalls at 0.015 Å); alpha_pos 2 with max_step_px 1.0: 42 / 79
-# (the clip does not bind). On dose1e5 alpha_pos 2 ends at 0.089 Å against the default's 0.086.
+# default (alpha_pos 1) 53 / 96, alpha_pos 2: 41 / 71, both ending at 0.0034 / 0.0033 Å, since
+# EQ5's denominator counts the measured frequencies (positions.denominator). Before, with it
+# over the whole window: default 65 / 106; alpha_pos 2: 42 / 78; alpha_pos 3: 46 / never
+# (ends at 0.0064 Å); alpha_pos 4: never (stalls at 0.015 Å); alpha_pos 2 with max_step_px
+# 1.0: 42 / 79 (the clip does not bind). On dose1e5 (upsample 1, where the denominator changes
+# nothing) alpha_pos 2 ends at 0.089 Å against the default's 0.086.
 # Seconds per iteration: every 22 Å window of these 9.3 Å scans overlaps every other, so each
 # batch holds one position and engine.batch_size cannot change anything; engine.workers = 1
 # runs as fast as the default; complex128 costs about 16 s per stage-2 iteration against 0.9 s;
