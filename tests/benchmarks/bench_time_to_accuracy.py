@@ -65,8 +65,9 @@ SHARED_ROWS = (
 ROWS = (*(name for name, _, _ in SHARED_ROWS), "synthetic")
 
 # Measured on noise_free, schedule 10/150/200/10, iterations to 0.01 / 0.005 Å (stay below):
-# default (alpha_pos 1) 53 / 96, alpha_pos 2: 41 / 71, both ending at 0.0034 / 0.0033 Å, since
-# EQ5's denominator counts the measured frequencies (positions.denominator). Before, with it
+# default (alpha_pos 1) 53 / 96 (29.0 s to 0.01 Å), alpha_pos 2: 41 / 71 (20.6 s), alpha_pos
+# 2 with A 5: 33 / 62 (18.0 s), all ending at 0.0033–0.0034 Å; alpha_pos 2.5 ends at 0.0092 Å;
+# since EQ5's denominator counts the measured frequencies (positions.denominator). Before, with it
 # over the whole window: default 65 / 106; alpha_pos 2: 42 / 78; alpha_pos 3: 46 / never
 # (ends at 0.0064 Å); alpha_pos 4: never (stalls at 0.015 Å); alpha_pos 2 with max_step_px
 # 1.0: 42 / 79 (the clip does not bind). On dose1e5 (upsample 1, where the denominator changes
@@ -75,7 +76,7 @@ ROWS = (*(name for name, _, _ in SHARED_ROWS), "synthetic")
 # batch holds one position and engine.batch_size cannot change anything; engine.workers = 1
 # runs as fast as the default; complex128 costs about 16 s per stage-2 iteration against 0.9 s;
 # upsample 1 runs about 3x faster per iteration but ends near 0.035 Å (README), above 0.01.
-FASTEST: dict = {"positions": {"alpha_pos": 2.0}}
+FASTEST: dict = {"positions": {"alpha_pos": 2.0}, "schedule": {"A": 5}}
 """Overrides of the default config (sections as JSON data) that reach the thresholds soonest."""
 CONVERGED: dict = {"schedule": {"stopping": "converged"}}
 """Overrides of the default config: stages end by measured convergence, the counts as bounds."""
