@@ -46,8 +46,9 @@ def gradient_terms(
 
 
 _FRACTION_SAMPLES = 16
-"""Windows (spread evenly over the scan order) that estimate :func:`measured_fraction`: 32 FFTs
-a pass, against four per position for the pass itself. On the shared MoS2 scan at 1e6 e/Å²
+"""Windows (spread evenly over the scan order) that estimate :func:`measured_fraction`: 48 FFTs
+a pass (16 ms at 128² windows, 3 % of a pass over the shared files' 1024 positions; 72 ms at
+256²), against four per position for the pass itself. On the shared MoS2 scan at 1e6 e/Å²
 (upsample 2) the share is 0.78 over all 1024 windows and 0.77–0.80 over any 16 spread over
 the scan; between single windows it varies by ±0.15."""
 
