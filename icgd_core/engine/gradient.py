@@ -49,7 +49,7 @@ _FRACTION_SAMPLES = 16
 """Windows (spread evenly over the scan order) that estimate :func:`measured_fraction`: 48 FFTs
 a pass (16 ms at 128² windows, 3 % of a pass over the shared files' 1024 positions; 72 ms at
 256²), against four per position for the pass itself. On the shared MoS2 scan at 1e6 e/Å²
-(upsample 2) the share is 0.78 over all 1024 windows and 0.77–0.80 over any 16 spread over
+(upsample 2) the share is 0.78 over all 1024 windows and 0.76–0.80 over any 16 spread over
 the scan; between single windows it varies by ±0.15."""
 
 
