@@ -16,7 +16,8 @@ only. :func:`measured_fraction` estimates that share of ``Σ|g|²`` for a pass.
 import numpy as np
 
 from icgd_core.config import PositionsConfig
-from icgd_core.fft import fft2, fftfreq, ifft2
+from icgd_core.fft import fft2, ifft2
+from icgd_core.physics import shift_ramps
 
 from ._kernels import gd_sums
 from .grid import HALO_PX
@@ -74,12 +75,10 @@ def measured_fraction(
     n = starts.shape[0]
     sample = np.unique(np.linspace(0, n - 1, min(n, _FRACTION_SAMPLES)).round().astype(np.intp))
     spectrum = fft2(probe.astype(np.complex128))
-    freq = fftfreq(k)
     band, total = np.zeros(2), np.zeros(2)
     g = np.empty((2, k, k), np.complex128)
     for i in sample:
-        ramp_y, ramp_x = np.exp(-2j * np.pi * fractions[i, :, None] * freq)
-        shifted = ifft2(spectrum * ramp_y[:, None] * ramp_x[None, :])
+        shifted = ifft2(spectrum * shift_ramps(fractions[i : i + 1], k)[0])
         y, x = starts[i]
         g[0] = obj[y + 1 : y + 1 + k, x : x + k] - obj[y - 1 : y - 1 + k, x : x + k]
         g[1] = obj[y : y + k, x + 1 : x + 1 + k] - obj[y : y + k, x - 1 : x - 1 + k]
